@@ -1,0 +1,223 @@
+"""The formulas of the core, each written once.
+
+Every function here works on plain tensors with broadcasting over leading dimensions
+(`[..., 3]` vectors), on any device and dtype, and is differentiable. Where a branch
+would be undefined (a square root of a negative number, a division by zero) the input
+is replaced by a safe value *before* the operation, so that masked-out rays put no
+NaN into the gradients of the others (a `torch.where` after the fact does not stop a
+NaN in the backward pass).
+"""
+import torch
+
+# A hit closer to the ray's start than this many units in the last place of the
+# quantities involved is the start itself (a ray leaving a surface), not a new hit.
+SELF_HIT_ULPS = 32.0
+
+
+def eps(tensor):
+    """Machine epsilon of a tensor's dtype."""
+    return torch.finfo(tensor.dtype).eps
+
+
+def dot(a, b):
+    return (a * b).sum(-1)
+
+
+def safe_norm(v):
+    """Euclidean norm over the last dimension with a finite gradient at zero."""
+    sq = dot(v, v)
+    positive = sq > 0
+    return torch.where(positive, torch.sqrt(torch.where(positive, sq, torch.ones_like(sq))), torch.zeros_like(sq))
+
+
+def normalize(v):
+    """Unit vectors; a zero vector stays zero (with a zero gradient)."""
+    n = safe_norm(v)
+    return v / torch.where(n > 0, n, torch.ones_like(n)).unsqueeze(-1)
+
+
+def safe_sqrt(x):
+    """sqrt(x) for x > 0 and 0 elsewhere, with no NaN or inf in the gradient."""
+    positive = x > 0
+    return torch.where(positive, torch.sqrt(torch.where(positive, x, torch.ones_like(x))), torch.zeros_like(x))
+
+
+def safe_divide(num, den):
+    """num / den where den != 0, and 0 elsewhere (gradient too)."""
+    nonzero = den != 0
+    return torch.where(nonzero, num / torch.where(nonzero, den, torch.ones_like(den)), torch.zeros_like(num))
+
+
+def sphere_intersect(origin, direction, center, radius):
+    """Nearest intersection in front of each ray with a sphere, in closed form.
+
+    origin, direction `[..., 3]` (direction of any non-zero length), center `[..., 3]`,
+    radius `[...]`. Returns `(t, hit)`: the ray parameter (`origin + t * direction` is
+    the hit point; +inf where there is none) and the hit mask. A ray starting inside
+    hits the exit point; one starting on the surface and leaving it hits nothing.
+
+    Numerics: the discriminant is taken geometrically, `r^2 - h^2` with `h` the distance
+    of the centre from the line (a vector re-projected once so that the error of the
+    first projection along the ray is removed), instead of `b^2 - ac`, which loses all
+    digits when the ray starts far from a small sphere. The two roots come from the
+    cancellation-free pair `q` and `c / q` (Press et al., Numerical Recipes, 3rd ed.,
+    sec. 5.6; Haines et al., Ray Tracing Gems, ch. 7, 2019).
+    """
+    f = origin - center
+    a = dot(direction, direction)
+    length = torch.sqrt(a)
+    unit = direction / length.unsqueeze(-1)
+    b = dot(f, unit)
+    perp = f - b.unsqueeze(-1) * unit
+    perp = perp - dot(perp, unit).unsqueeze(-1) * unit
+    r2 = radius * radius
+    disc = r2 - dot(perp, perp)
+    real = disc >= 0
+    root = safe_sqrt(disc)
+    sign = torch.where(b >= 0, torch.ones_like(b), -torch.ones_like(b))
+    q = -(b + sign * root)
+    c = dot(f, f) - r2
+    q_safe = torch.where(q != 0, q, torch.ones_like(q))
+    s1 = torch.where(q != 0, q, torch.zeros_like(q))
+    s2 = torch.where(q != 0, c / q_safe, torch.zeros_like(q))
+    near, far = torch.minimum(s1, s2), torch.maximum(s1, s2)
+    # Error of the roots: about eps * (|f|^2 + r^2) / |q| (the rounding of c, divided by q).
+    tolerance = SELF_HIT_ULPS * eps(f) * (dot(f, f) + r2) / torch.where(q != 0, q.abs(), torch.ones_like(q))
+    use_near = real & (near > tolerance)
+    use_far = real & ~use_near & (far > tolerance)
+    hit = use_near | use_far
+    s = torch.where(use_near, near, torch.where(use_far, far, torch.full_like(near, float("inf"))))
+    return s / length, hit
+
+
+def sphere_normal(point, center, radius):
+    """Outward unit normal of a sphere at a point on it."""
+    return (point - center) / radius.unsqueeze(-1)
+
+
+def plane_intersect(origin, direction, point, normal):
+    """Ray parameter of the intersection with the plane through `point` with `normal`.
+
+    Returns `(t, denominator)`; `t` is NaN where the ray is parallel to the plane
+    (denominator 0), Odak's convention.
+    """
+    den = dot(normal, direction)
+    num = dot(normal, point - origin)
+    t = safe_divide(num, den)
+    return torch.where(den != 0, t, torch.full_like(t, float("nan"))), den
+
+
+def triangle_intersect(origin, direction, v0, v1, v2):
+    """Watertight ray/triangle intersection (Woop, Benthin and Wald, JCGT 2(1), 2013).
+
+    All arguments `[..., 3]`, broadcast together. The ray is sheared so that it runs
+    along +z; the three 2-D edge functions are then computed from the sheared vertices
+    alone, so two triangles that share an edge evaluate it with the same operands and
+    exactly opposite signs: no ray passes between them. Edges and vertices count as
+    inside (a ray through a shared edge hits both; the nearest-hit choice picks one).
+    Returns `(t, barycentric [..., 3], hit)`: `t` the ray parameter (+inf where there is
+    no hit in front), barycentric weights of v0, v1, v2, and the hit mask. Degenerate
+    (zero-area) triangles and rays in the triangle's plane are misses.
+    """
+    shape = torch.broadcast_shapes(origin.shape, direction.shape, v0.shape, v1.shape, v2.shape)
+    direction = direction.expand(shape)
+    kz = direction.abs().argmax(-1, keepdim=True)
+    kx = (kz + 1) % 3
+    ky = (kx + 1) % 3
+    dz = direction.gather(-1, kz)
+    # Keep the winding: swap x and y when the ray runs along -z.
+    kx, ky = torch.where(dz < 0, ky, kx), torch.where(dz < 0, kx, ky)
+    dx, dy = direction.gather(-1, kx), direction.gather(-1, ky)
+    sx, sy, sz = dx / dz, dy / dz, 1.0 / dz
+
+    def shear(v):
+        p = (v - origin).expand(shape)
+        pz = p.gather(-1, kz)
+        return p.gather(-1, kx) - sx * pz, p.gather(-1, ky) - sy * pz, sz * pz
+
+    ax, ay, az = shear(v0)
+    bx, by, bz = shear(v1)
+    cx, cy, cz = shear(v2)
+    u = cx * by - cy * bx
+    v = ax * cy - ay * cx
+    w = bx * ay - by * ax
+    inside = ((u >= 0) & (v >= 0) & (w >= 0)) | ((u <= 0) & (v <= 0) & (w <= 0))
+    det = u + v + w
+    tsum = u * az + v * bz + w * cz
+    t = safe_divide(tsum, det)
+    zmax = torch.maximum(torch.maximum(az.abs(), bz.abs()), cz.abs())
+    hit = inside & (det != 0) & (t > SELF_HIT_ULPS * eps(t) * zmax)
+    bary = torch.cat([safe_divide(u, det), safe_divide(v, det), safe_divide(w, det)], -1)
+    hit = hit.squeeze(-1)
+    t = torch.where(hit, t.squeeze(-1), torch.full_like(t.squeeze(-1), float("inf")))
+    return t, bary, hit
+
+
+def triangle_normal(v0, v1, v2):
+    """Unit normal by the right-hand rule over v0 -> v1 -> v2 (NaN for zero area)."""
+    n = torch.linalg.cross(v1 - v0, v2 - v0)
+    length = safe_norm(n)
+    return torch.where((length > 0).unsqueeze(-1), n / torch.where(length > 0, length, torch.ones_like(length)).unsqueeze(-1),
+                       torch.full_like(n, float("nan")))
+
+
+def reflect_direction(direction, normal):
+    """Mirror reflection `d - 2 (d.n) n / (n.n)`: the normal may have any length or sign."""
+    return direction - (2.0 * safe_divide(dot(direction, normal), dot(normal, normal))).unsqueeze(-1) * normal
+
+
+def refract_direction(direction, normal, n1, n2):
+    """Vector form of Snell's law, closed form.
+
+    direction, normal `[..., 3]` of any length; the normal may face either way.
+    n1 (incident medium) and n2 broadcast against `[...]`. Returns `(refracted unit
+    direction, tir)`; where total internal reflection occurs (at and beyond the
+    critical angle) `tir` is true and the direction is NaN.
+    """
+    d = normalize(direction)
+    n = normalize(normal)
+    cos_i = -dot(d, n)
+    flip = torch.where(cos_i < 0, -torch.ones_like(cos_i), torch.ones_like(cos_i))
+    n = n * flip.unsqueeze(-1)
+    cos_i = cos_i * flip
+    mu = torch.as_tensor(n1, dtype=d.dtype, device=d.device) / torch.as_tensor(n2, dtype=d.dtype, device=d.device)
+    # sin^2 from the cross product keeps its digits at near-normal incidence.
+    cross = torch.linalg.cross(d, n)
+    k = 1.0 - mu * mu * dot(cross, cross)
+    tir = k <= 0
+    out = mu.unsqueeze(-1) * d + (mu * cos_i - safe_sqrt(k)).unsqueeze(-1) * n
+    out = normalize(out)
+    return torch.where(tir.unsqueeze(-1), torch.full_like(out, float("nan")), out), tir
+
+
+def refract_spencer_murty(direction, normal, n1, n2, tolerance=1e-2, max_iterations=100):
+    """Refraction by the Newton iteration of Spencer and Murty (JOSA 52(6), 672, 1962).
+
+    Solves `G^2 + 2 a G + b = 0` for the refracted `mu d + G n`, with `a = mu d.n / n.n`,
+    `b = (mu^2 - 1) / n.n`, from `G0 = -b / (2a)`, until the step is below `tolerance`
+    or `max_iterations` is reached (total internal reflection never converges; its rays
+    come back flagged). Kept as the alternative that `bench` compares with the closed
+    form. Returns `(direction, iterations, converged)`.
+    """
+    d = normalize(direction)
+    n = normal
+    if torch.any(dot(d, n) > 0):
+        n = torch.where((dot(d, n) > 0).unsqueeze(-1), -n, n)
+    mu = torch.as_tensor(n1, dtype=d.dtype, device=d.device) / torch.as_tensor(n2, dtype=d.dtype, device=d.device)
+    nn = dot(n, n)
+    a = mu * dot(d, n) / nn
+    b = (mu * mu - 1.0) / nn
+    g = -b / (2.0 * a)
+    iterations = 0
+    step = torch.full_like(g, float("inf"))
+    while iterations < max_iterations:
+        iterations += 1
+        new = g - (g * g + 2.0 * a * g + b) / (2.0 * (g + a))
+        step = (new - g).abs()
+        g = new
+        if not torch.any(step > tolerance):
+            break
+    converged = (step <= tolerance) & (a * a - b > 0)
+    out = mu.unsqueeze(-1) * d + g.unsqueeze(-1) * n
+    out = torch.where(converged.unsqueeze(-1), out, torch.full_like(out, float("nan")))
+    return out, iterations, converged
