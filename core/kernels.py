@@ -65,28 +65,29 @@ def sphere_intersect(origin, direction, center, radius):
     """
     f = origin - center
     a = dot(direction, direction)
-    length = torch.sqrt(a)
+    length = a.sqrt()
     unit = direction / length.unsqueeze(-1)
     b = dot(f, unit)
-    perp = f - b.unsqueeze(-1) * unit
-    perp = perp - dot(perp, unit).unsqueeze(-1) * unit
+    perp = torch.addcmul(f, b.unsqueeze(-1), unit, value=-1)
+    perp = torch.addcmul(perp, dot(perp, unit).unsqueeze(-1), unit, value=-1)
     r2 = radius * radius
     disc = r2 - dot(perp, perp)
-    real = disc >= 0
-    root = safe_sqrt(disc)
-    sign = torch.where(b >= 0, torch.ones_like(b), -torch.ones_like(b))
-    q = -(b + sign * root)
-    c = dot(f, f) - r2
-    q_safe = torch.where(q != 0, q, torch.ones_like(q))
-    s1 = torch.where(q != 0, q, torch.zeros_like(q))
-    s2 = torch.where(q != 0, c / q_safe, torch.zeros_like(q))
-    near, far = torch.minimum(s1, s2), torch.maximum(s1, s2)
+    # Clamping at the smallest normal number (not at 0) keeps sqrt's gradient finite
+    # for the rays that miss; they are masked out below.
+    tiny = torch.finfo(disc.dtype).tiny
+    root = disc.clamp(min=tiny).sqrt()
+    q = -(b + root.copysign(b))
+    q_abs = q.abs().clamp(min=tiny)
+    q = q_abs.copysign(q)
+    ff = dot(f, f)
+    other = (ff - r2) / q
+    near, far = torch.minimum(q, other), torch.maximum(q, other)
     # Error of the roots: about eps * (|f|^2 + r^2) / |q| (the rounding of c, divided by q).
-    tolerance = SELF_HIT_ULPS * eps(f) * (dot(f, f) + r2) / torch.where(q != 0, q.abs(), torch.ones_like(q))
+    tolerance = (SELF_HIT_ULPS * eps(disc)) * (ff + r2) / q_abs
+    real = disc >= 0
     use_near = real & (near > tolerance)
-    use_far = real & ~use_near & (far > tolerance)
-    hit = use_near | use_far
-    s = torch.where(use_near, near, torch.where(use_far, far, torch.full_like(near, float("inf"))))
+    hit = use_near | (real & (far > tolerance))
+    s = torch.where(use_near, near, far).masked_fill(~hit, float("inf"))
     return s / length, hit
 
 
