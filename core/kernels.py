@@ -62,7 +62,18 @@ def sphere_intersect(origin, direction, center, radius):
     digits when the ray starts far from a small sphere. The two roots come from the
     cancellation-free pair `q` and `c / q` (Press et al., Numerical Recipes, 3rd ed.,
     sec. 5.6; Haines et al., Ray Tracing Gems, ch. 7, 2019).
+
+    Inputs of lower precision than float64 are solved in float64 and `t` comes back in
+    their dtype: in float32 the rounding of `origin - center` alone (half an ulp of |f|,
+    0.03 at 1e6) can exceed a small sphere's radius, which no float32 formula recovers.
+    The self-hit tolerance keeps the inputs' epsilon (a start point on the surface is
+    only as exact as the dtype it came in).
     """
+    dtype = torch.promote_types(torch.promote_types(origin.dtype, direction.dtype),
+                                torch.promote_types(center.dtype, radius.dtype))
+    input_eps = torch.finfo(dtype).eps
+    if torch.finfo(dtype).bits < 64 and origin.device.type != "mps":
+        origin, direction, center, radius = (x.to(torch.float64) for x in (origin, direction, center, radius))
     f = origin - center
     a = dot(direction, direction)
     length = a.sqrt()
@@ -83,12 +94,14 @@ def sphere_intersect(origin, direction, center, radius):
     other = (ff - r2) / q
     near, far = torch.minimum(q, other), torch.maximum(q, other)
     # Error of the roots: about eps * (|f|^2 + r^2) / |q| (the rounding of c, divided by q).
-    tolerance = (SELF_HIT_ULPS * eps(disc)) * (ff + r2) / q_abs
+    tolerance = (SELF_HIT_ULPS * input_eps) * (ff + r2) / q_abs
     real = disc >= 0
     use_near = real & (near > tolerance)
     hit = use_near | (real & (far > tolerance))
-    s = torch.where(use_near, near, far).masked_fill(~hit, float("inf"))
-    return s / length, hit
+    # The inf goes in after the division: inf / length would put 0 * inf = NaN into the
+    # gradient of a missing ray's direction.
+    s = torch.where(use_near, near, far).masked_fill(~hit, 0.0)
+    return (s / length).masked_fill(~hit, float("inf")).to(dtype), hit
 
 
 def sphere_normal(point, center, radius):

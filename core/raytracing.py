@@ -172,7 +172,12 @@ def is_it_on_triangle(point_to_check, triangle):
     inside = torch.ones(p.shape[0], dtype=torch.bool, device=p.device)
     for start, end in ((a, b), (b, c), (c, a)):
         edge = end - start
-        e = edge[0] * (q[:, 1] - start[1]) - edge[1] * (q[:, 0] - start[0])
+        # Evaluated from the lexicographically smaller endpoint, so that the triangle
+        # across a shared edge computes the same number with the opposite sign.
+        swap = bool(start[0] > end[0] or (start[0] == end[0] and start[1] > end[1]))
+        low, high = (end, start) if swap else (start, end)
+        e = (high[0] - low[0]) * (q[:, 1] - low[1]) - (high[1] - low[1]) * (q[:, 0] - low[0])
+        e = -e if swap else e
         owned = bool(edge[1] < 0 or (edge[1] == 0 and edge[0] < 0))
         inside &= (e > 0) | ((e == 0) & owned)
     return inside
