@@ -62,6 +62,10 @@ class _Reader:
         self.used.add(name)
         if name not in self.table:
             if required:
+                unknown = sorted(set(self.table) - self.used)
+                close = difflib.get_close_matches(name, unknown, n=1)
+                if close:
+                    raise self.context.error(self.key(close[0]), f"unknown key (did you mean {name!r}?)")
                 raise self.context.error(self.key(name), f"missing (required: {KINDS[kind][0](**limits)})", anchor=self.path)
             return default
         value = self.table[name]

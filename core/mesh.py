@@ -1,0 +1,671 @@
+"""Triangle meshes at scale: the nearest triangle in front of each ray, with gradients.
+
+The search is split in two phases (DESIGN.md):
+
+1. *Which triangle* each ray hits is found without gradients, by the fastest tool
+   at hand: Intel Embree (through the `embreex` package) for tensors on the CPU, or
+   a bounding volume hierarchy traversed in torch (`TorchBVH`, any device, bounded
+   memory) where Embree is missing or the tensors live elsewhere.
+2. The hit is then recomputed in torch for that triangle alone
+   (`core.surfaces.hit_on_triangles`), so gradients reach ray origins, directions and
+   vertex positions at a cost of O(rays).
+
+Both searches give the kernel's answer (`core.kernels.triangle_intersect`, watertight,
+back faces count, a hit must lie a few units in the last place in front of the start)
+and so agree with `intersect_w_triangle` ray by ray, except where two triangles are hit
+at the same distance (a ray through a shared edge), where either may be reported.
+
+Embree works in float32. Its answer is a candidate: the second phase checks it with the
+kernel in the caller's dtype. Where the kernel rejects the candidate (the ray starts on
+that triangle, or float32 and the caller's precision judge an edge differently), the
+ray is asked again a little further on (a ray leaving a surface), and what is still in
+dispute is settled by the torch search, exactly. A ray that Embree finds to miss
+everything is taken as a miss; in float64 that can differ from the torch search only
+for rays grazing a silhouette within float32 rounding of it.
+"""
+import math
+import os
+import weakref
+from concurrent.futures import ThreadPoolExecutor
+
+import torch
+
+from . import _checks, kernels
+from .ray import Hit, Rays
+from .surfaces import hit_on_triangles
+
+try:  # Embree is optional: without it (or off the CPU) the torch search is used.
+    from embreex import mesh_construction as _embree_mesh
+    from embreex import rtcore_scene as _embree_scene
+except ImportError:  # pragma: no cover - depends on the environment
+    _embree_mesh = _embree_scene = None
+
+BACKENDS = ("auto", "embree", "torch")
+
+# Embree: the distance a disputed ray is advanced before it is asked again, in units
+# in the last place (float32) of its start point's coordinates and of the disputed hit
+# distance; each retry multiplies it by 16.
+RETRY_ULPS = 64.0
+RETRIES = 2
+
+
+def embree_available():
+    """True when the `embreex` package (Intel Embree) can be imported."""
+    return _embree_scene is not None
+
+
+# --------------------------------------------------------------------------- checks
+
+def _triangle_soup(value, name="triangles"):
+    value = _checks.as_tensor(value, name)
+    if value.ndim == 2 and tuple(value.shape) == (3, 3):
+        value = value.unsqueeze(0)
+    if value.ndim != 3 or tuple(value.shape[1:]) != (3, 3):
+        raise _checks.shape_error(name, "[3, 3] or [T, 3, 3]", value)
+    return value
+
+
+def _backend(backend, device):
+    if backend not in BACKENDS:
+        raise ValueError(f"backend: expected one of {', '.join(map(repr, BACKENDS))}, got {backend!r}")
+    if backend == "embree":
+        if not embree_available():
+            raise RuntimeError("backend='embree': the embreex package is not installed (pip install embreex)")
+        return "embree"
+    if backend == "auto":
+        return "embree" if embree_available() and device.type == "cpu" else "torch"
+    return "torch"
+
+
+# --------------------------------------------------------------------- the geometry
+
+class Mesh:
+    """A triangle mesh surface with `intersect(rays) -> Hit` (nearest hit per ray).
+
+    Either `vertices` `[V, 3]` and integer `faces` `[F, 3]` (indices into the vertices),
+    or a triangle soup `[F, 3, 3]` (or one triangle `[3, 3]`) with `faces=None`. The
+    vertex tensor may require grad: hits are differentiable with respect to it.
+    `backend` picks the search ('auto': Embree on the CPU where installed, else the
+    torch BVH; 'embree'; 'torch'). The acceleration structures are built on first use
+    and rebuilt only when the vertex tensor is replaced or changed in place.
+    Hit records: `index` is the face hit (-1 for a miss), `normal` the unit normal by
+    the right-hand rule over the face's vertex order, `front` true where the ray met
+    the side that normal points to (back faces are hits too).
+    """
+
+    def __init__(self, vertices, faces=None, backend="auto"):
+        if faces is None:
+            soup = _triangle_soup(vertices, "vertices")
+            self.vertices = soup.reshape(-1, 3)
+            self.faces = torch.arange(self.vertices.shape[0], device=soup.device).reshape(-1, 3)
+        else:
+            self.vertices = _checks.points(vertices, "vertices")
+            faces = torch.as_tensor(faces, device=self.vertices.device)
+            if faces.ndim != 2 or faces.shape[1] != 3 or faces.is_floating_point() or faces.dtype == torch.bool:
+                raise _checks.shape_error("faces", "[F, 3] integers", faces)
+            faces = faces.long()
+            if faces.numel() and (faces.min() < 0 or faces.max() >= self.vertices.shape[0]):
+                raise ValueError(f"faces: indices must lie in 0..{self.vertices.shape[0] - 1}, "
+                                 f"got {int(faces.min())}..{int(faces.max())}")
+            self.faces = faces
+        _backend(backend, self.vertices.device)
+        self.backend = backend
+        self._accel = {}
+
+    @classmethod
+    def from_triangles(cls, triangles, backend="auto"):
+        """A mesh from a triangle soup `[T, 3, 3]`."""
+        return cls(triangles, None, backend)
+
+    def __len__(self):
+        return self.faces.shape[0]
+
+    @property
+    def dtype(self):
+        return self.vertices.dtype
+
+    @property
+    def device(self):
+        return self.vertices.device
+
+    @property
+    def triangles(self):
+        """The faces as a differentiable triangle soup `[F, 3, 3]`."""
+        return self.vertices[self.faces]
+
+    # Acceleration structures, keyed on the identity and version of the tensors they
+    # were built from (an in-place change bumps the version).
+    def _key(self):
+        return (id(self.vertices), self.vertices._version, id(self.faces), self.faces._version)
+
+    def _cached(self, kind, build):
+        key = self._key()
+        entry = self._accel.get(kind)
+        if entry is None or entry[0] != key:
+            entry = (key, build())
+            self._accel[kind] = entry
+        return entry[1]
+
+    def embree(self):
+        """The Embree scene of this mesh (built on first use)."""
+        return self._cached("embree", lambda: EmbreeIndex(self.vertices, self.faces))
+
+    def bvh(self):
+        """The torch BVH of this mesh (built on first use)."""
+        return self._cached("bvh", lambda: TorchBVH(self.triangles.detach()))
+
+    def search(self, rays: Rays, backend=None):
+        """Index of the nearest triangle hit by each ray (-1: none), without gradients."""
+        backend = _backend(self.backend if backend is None else backend, self.device)
+        with torch.no_grad():
+            if backend == "torch":
+                return self.bvh().search(rays.origin, rays.direction)
+            return _embree_search(self, rays.origin, rays.direction)
+
+    def intersect(self, rays: Rays, backend=None) -> Hit:
+        """The nearest hit of each ray (`Hit`, differentiable), see the class notes."""
+        if not isinstance(rays, Rays):
+            raise TypeError(f"rays: expected core.Rays, got {type(rays).__name__} (use Rays.from_odak for [m, 2, 3])")
+        if rays.device != self.device:
+            raise ValueError(f"rays are on {rays.device}, the mesh on {self.device}: move one of them")
+        dtype = torch.promote_types(rays.dtype, self.dtype)
+        if rays.dtype != dtype:
+            rays = Rays(rays.origin.to(dtype), rays.direction.to(dtype))
+        triangles = self.triangles.to(dtype)
+        backend = _backend(self.backend if backend is None else backend, self.device)
+        with torch.no_grad():
+            if backend == "torch":
+                index = self.bvh().search(rays.origin, rays.direction)
+                return hit_on_triangles(rays, triangles, index)
+            index, embree_t = _embree_candidates(self, rays.origin, rays.direction)
+        hit = hit_on_triangles(rays, triangles, index)
+        disputed = (index >= 0) & ~hit.mask
+        if bool(disputed.any()):
+            rows = disputed.nonzero().squeeze(1)
+            with torch.no_grad():
+                settled = _settle(self, rays.origin[rows], rays.direction[rows], embree_t[rows])
+            again = hit_on_triangles(rays.select(rows), triangles, settled)
+            hit = Hit(*(getattr(hit, name).index_put((rows,), getattr(again, name))
+                        for name in ("t", "point", "normal", "mask", "front", "index")))
+        return hit
+
+
+def icosphere(subdivisions=0, radius=1.0, dtype=None, device=None):
+    """A geodesic sphere: an icosahedron whose faces are split in four `subdivisions`
+    times, every vertex projected onto the sphere. Returns `(vertices [V, 3], faces [F, 3])`
+    with `F = 20 * 4**subdivisions`, faces wound counter-clockwise seen from outside
+    (normals by the right-hand rule point outward)."""
+    dtype = dtype or torch.get_default_dtype()
+    g = (1.0 + 5.0 ** 0.5) / 2.0
+    v = torch.tensor([[-1, g, 0], [1, g, 0], [-1, -g, 0], [1, -g, 0], [0, -1, g], [0, 1, g], [0, -1, -g], [0, 1, -g],
+                      [g, 0, -1], [g, 0, 1], [-g, 0, -1], [-g, 0, 1]], dtype=torch.float64, device=device)
+    f = torch.tensor([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2],
+                      [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5],
+                      [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], device=device)
+    v = v / v.norm(dim=1, keepdim=True)
+    for _ in range(int(subdivisions)):
+        edges = torch.cat((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]])).sort(dim=1).values
+        unique, inverse = torch.unique(edges, dim=0, return_inverse=True)
+        middle = v[unique[:, 0]] + v[unique[:, 1]]
+        middle = middle / middle.norm(dim=1, keepdim=True)
+        m = inverse.reshape(3, -1).T + v.shape[0]
+        v = torch.cat((v, middle))
+        a, b, c = f.T
+        ab, bc, ca = m.T
+        f = torch.cat((torch.stack((a, ab, ca), 1), torch.stack((b, bc, ab), 1),
+                       torch.stack((c, ca, bc), 1), torch.stack((ab, bc, ca), 1)))
+    return (v * radius).to(dtype), f
+
+
+# ------------------------------------------------------------------------ Embree
+
+_POOL = None
+
+
+def _pool():
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1), thread_name_prefix="embree")
+    return _POOL
+
+
+class EmbreeIndex:
+    """An Embree scene (float32, robust mode: watertight at shared edges) over a mesh.
+
+    `vertices` `[V, 3]` and `faces` `[F, 3]`, or a soup `[F, 3, 3]` with `faces=None`.
+    Degenerate and non-finite triangles are never hit. Building copies the geometry and
+    commits the scene.
+    """
+
+    def __init__(self, vertices, faces=None):
+        if not embree_available():
+            raise RuntimeError("Embree is not available: pip install embreex")
+        import numpy as np
+
+        self.scene = _embree_scene.EmbreeScene(robust=True)
+        if faces is None:
+            soup = vertices.detach().to("cpu", torch.float32).reshape(-1, 3, 3).contiguous().numpy()
+            self.count = soup.shape[0]
+            self._geometry = _embree_mesh.TriangleMesh(self.scene, soup)
+        else:
+            v = vertices.detach().to("cpu", torch.float32).contiguous().numpy()
+            f = faces.detach().to("cpu", torch.int32).contiguous().numpy()
+            self.count = f.shape[0]
+            self._geometry = _embree_mesh.TriangleMesh(self.scene, v, f)
+        # The scene is committed (the hierarchy built) on its first query: do it now.
+        one = np.zeros((1, 3), np.float32)
+        self.scene.run(one, one + np.float32([0, 0, 1]), output=1)
+
+    def query(self, origin, direction, threads=None):
+        """Nearest hit per ray in float32: `(primitive [m] int64, -1 for a miss; t [m] float32, inf for a miss)`.
+
+        origin, direction: tensors or arrays `[m, 3]`. The rays are split over threads.
+        """
+        import numpy as np
+
+        o = _as_float32_array(origin)
+        d = _as_float32_array(direction)
+        m = o.shape[0]
+        prim = np.empty(m, np.int64)
+        t = np.empty(m, np.float32)
+        if m == 0:
+            return torch.from_numpy(prim), torch.from_numpy(t)
+        threads = threads or (os.cpu_count() or 1)
+        parts = max(1, min(threads, m // 4096))
+        bounds = [round(i * m / parts) for i in range(parts + 1)]
+
+        def work(i):
+            lo, hi = bounds[i], bounds[i + 1]
+            out = self.scene.run(o[lo:hi], d[lo:hi], query="INTERSECT", output=1)
+            p = out["primID"].astype(np.int64)
+            prim[lo:hi] = np.where(out["geomID"] >= 0, p, -1)
+            t[lo:hi] = np.where(prim[lo:hi] >= 0, out["tfar"], np.inf)
+
+        if parts == 1:
+            work(0)
+        else:
+            list(_pool().map(work, range(parts)))
+        return torch.from_numpy(prim), torch.from_numpy(t)
+
+
+def _as_float32_array(value):
+    import numpy as np
+
+    if isinstance(value, torch.Tensor):
+        return value.detach().to("cpu", torch.float32).contiguous().numpy()
+    return np.ascontiguousarray(value, dtype=np.float32)
+
+
+def _embree_candidates(mesh, origin, direction):
+    """Embree's choice per ray (on the rays' device) and its float32 distance (CPU)."""
+    index, t = mesh.embree().query(origin, direction)
+    return index.to(origin.device), t
+
+
+def _kernel_hits(origin, direction, triangles, index):
+    """Kernel hit mask of each ray with its candidate (-1: no candidate)."""
+    chosen = triangles[index.clamp(min=0)]
+    _, _, hit = kernels.triangle_intersect(origin, direction, chosen[:, 0], chosen[:, 1], chosen[:, 2])
+    return hit & (index >= 0)
+
+
+def _settle(mesh, origin, direction, embree_t):
+    """The kernel's nearest triangle for rays whose Embree candidate the kernel rejected."""
+    triangles = mesh.triangles.detach().to(origin.dtype)
+    result = torch.full((origin.shape[0],), -1, dtype=torch.long, device=origin.device)
+    open_rows = torch.arange(origin.shape[0], device=origin.device)
+    t = embree_t.to(torch.float64)
+    scale = origin.detach().abs().amax(-1).to("cpu", torch.float64)
+    ulps = RETRY_ULPS
+    # A ray leaving a surface: ask Embree again from a little further on.
+    for _ in range(RETRIES):
+        if open_rows.numel() == 0:
+            break
+        step = t + ulps * torch.finfo(torch.float32).eps * (scale + t.abs())
+        moved = origin[open_rows] + step.to(origin.device, origin.dtype).unsqueeze(-1) * direction[open_rows]
+        index, t_new = mesh.embree().query(moved, direction[open_rows])
+        index = index.to(origin.device)
+        ok = _kernel_hits(origin[open_rows], direction[open_rows], triangles, index)
+        result[open_rows[ok]] = index[ok]
+        # Rays Embree now finds to miss everything stay open: the exact search decides.
+        keep = ~ok.cpu()
+        t = (step + t_new.to(torch.float64))[keep]
+        t = torch.where(torch.isfinite(t), t, step[keep])
+        scale = scale[keep]
+        open_rows = open_rows[keep.to(origin.device)]
+        ulps *= 16.0
+    if open_rows.numel():
+        result[open_rows] = _exact_search(mesh, origin[open_rows], direction[open_rows])
+    return result
+
+
+def _exact_search(mesh, origin, direction):
+    """The kernel's nearest triangle by brute force for a few rays, else by the BVH."""
+    if origin.shape[0] * len(mesh) <= (1 << 22) or len(mesh) <= 64:
+        return brute_force_search(origin, direction, mesh.triangles.detach().to(origin.dtype))
+    return mesh.bvh().search(origin, direction)
+
+
+def _embree_search(mesh, origin, direction):
+    index, t = _embree_candidates(mesh, origin, direction)
+    triangles = mesh.triangles.detach().to(torch.promote_types(origin.dtype, mesh.dtype))
+    origin, direction = origin.to(triangles.dtype), direction.to(triangles.dtype)
+    disputed = (index >= 0) & ~_kernel_hits(origin, direction, triangles, index)
+    if bool(disputed.any()):
+        rows = disputed.nonzero().squeeze(1)
+        index[rows] = _settle(mesh, origin[rows], direction[rows], t[rows.cpu()])
+    return index
+
+
+# ----------------------------------------------------------------- torch search
+
+def _update_best(best_t, best_i, ray, t, tri):
+    """Fold hits `(ray, t, tri)` into the per-ray best (nearest; ties: lowest index)."""
+    hit = torch.isfinite(t)
+    ray, t, tri = ray[hit], t[hit], tri[hit]
+    if ray.numel() == 0:
+        return
+    before = best_t.clone()
+    best_t.scatter_reduce_(0, ray, t, reduce="amin", include_self=True)
+    best_i.masked_fill_(best_t < before, torch.iinfo(torch.long).max)
+    tied = t == best_t[ray]
+    best_i.scatter_reduce_(0, ray[tied], tri[tied], reduce="amin", include_self=True)
+
+
+def brute_force_search(origin, direction, triangles, tile=1 << 20):
+    """The kernel's nearest triangle per ray (-1: none) by testing every pair, in tiles
+    of at most `tile` ray-triangle pairs (bounded memory). For small meshes or few rays."""
+    m, count = origin.shape[0], triangles.shape[0]
+    best_t = torch.full((m,), float("inf"), dtype=origin.dtype, device=origin.device)
+    best_i = torch.full((m,), torch.iinfo(torch.long).max, dtype=torch.long, device=origin.device)
+    if m and count:
+        rays_per = max(1, tile // count)
+        tris_per = min(count, max(1, tile))
+        for r0 in range(0, m, rays_per):
+            o, d = origin[r0:r0 + rays_per, None], direction[r0:r0 + rays_per, None]
+            for t0 in range(0, count, tris_per):
+                part = triangles[t0:t0 + tris_per]
+                t, _, _ = kernels.triangle_intersect(o, d, part[None, :, 0], part[None, :, 1], part[None, :, 2])
+                ray = torch.arange(r0, r0 + o.shape[0], device=origin.device)[:, None].expand_as(t)
+                tri = torch.arange(t0, t0 + part.shape[0], device=origin.device)[None, :].expand_as(t)
+                _update_best(best_t, best_i, ray.reshape(-1), t.reshape(-1), tri.reshape(-1))
+    return torch.where(torch.isfinite(best_t), best_i, torch.full_like(best_i, -1))
+
+
+def _spread_bits(x):
+    """Insert two zero bits between the low 21 bits of each integer (for Morton codes)."""
+    x = x & 0x1FFFFF
+    x = (x | (x << 32)) & 0x1F00000000FFFF
+    x = (x | (x << 16)) & 0x1F0000FF0000FF
+    x = (x | (x << 8)) & 0x100F00F00F00F00F
+    x = (x | (x << 4)) & 0x10C30C30C30C30C3
+    x = (x | (x << 2)) & 0x1249249249249249
+    return x
+
+
+class TorchBVH:
+    """A bounding volume hierarchy over a triangle soup `[T, 3, 3]`, searched in torch.
+
+    Built on the triangles' device: the triangles are sorted along a Morton curve of
+    their centroids (63-bit codes) and grouped `leaf_size` to a leaf; the leaves form
+    the bottom of a complete `branching`-ary tree whose boxes are reduced level by level
+    (no Python loop over triangles). Boxes are widened by a few units in the last place,
+    so that a ray the kernel counts as a hit is never culled. The search walks all rays
+    of a chunk down the tree together, one level per step, as a list of (ray, node)
+    pairs; lists longer than `max_pairs` are split and walked depth first, and boxes
+    farther than a ray's nearest hit so far are dropped. Memory stays bounded by
+    `chunk` rays and `max_pairs` pairs whatever the scene. Leaves are tested with
+    `core.kernels.triangle_intersect`; the nearest hit wins, ties go to the lowest index.
+    """
+
+    def __init__(self, triangles, leaf_size=8, branching=4):
+        triangles = _triangle_soup(triangles).detach()
+        self.dtype, self.device = triangles.dtype, triangles.device
+        self.count = count = triangles.shape[0]
+        self.leaf_size, self.branching = int(leaf_size), int(branching)
+        if self.leaf_size < 1 or self.branching < 2:
+            raise ValueError(f"leaf_size >= 1 and branching >= 2 expected, got {leaf_size}, {branching}")
+        L, B = self.leaf_size, self.branching
+        finite = torch.isfinite(triangles).all(dim=(1, 2))
+        centroid = torch.where(finite[:, None], triangles.mean(1), torch.zeros((), dtype=self.dtype, device=self.device))
+        if count:
+            lo, hi = centroid[finite].amin(0) if finite.any() else centroid.amin(0), centroid[finite].amax(0) if finite.any() else centroid.amax(0)
+            cell = ((centroid - lo) / torch.clamp(hi - lo, min=torch.finfo(self.dtype).tiny) * (2 ** 21 - 1))
+            q = cell.clamp(0, 2 ** 21 - 1).long()
+            code = _spread_bits(q[:, 0]) | (_spread_bits(q[:, 1]) << 1) | (_spread_bits(q[:, 2]) << 2)
+            order = torch.argsort(code, stable=True)
+        else:
+            order = torch.zeros(0, dtype=torch.long, device=self.device)
+        leaves = max(1, math.ceil(count / L))
+        self.depth = depth = max(0, math.ceil(math.log(leaves, B) - 1e-9)) if leaves > 1 else 0
+        while B ** depth < leaves:
+            depth += 1
+        self.depth = depth
+        slots = (B ** depth) * L
+        ids = torch.full((slots,), -1, dtype=torch.long, device=self.device)
+        ids[:count] = order
+        self.ids = ids.reshape(-1, L)  # [leaves, L] original triangle index, -1 for padding
+        verts = torch.zeros((slots, 3, 3), dtype=self.dtype, device=self.device)
+        verts[:count] = triangles[order]
+        self.verts = verts.reshape(-1, L, 3, 3)
+        # Leaf boxes over the real triangles; empty boxes become NaN (never entered).
+        valid = (ids >= 0) & torch.cat((finite[order], torch.zeros(slots - count, dtype=torch.bool, device=self.device)))
+        inf = torch.tensor(float("inf"), dtype=self.dtype, device=self.device)
+        lo = torch.where(valid[:, None], verts.amin(1), inf).reshape(-1, L, 3).amin(1)
+        hi = torch.where(valid[:, None], verts.amax(1), -inf).reshape(-1, L, 3).amax(1)
+        boxes = [None] * (depth + 1)
+        for level in range(depth, -1, -1):
+            empty = ~(lo <= hi).all(-1, keepdim=True)
+            pad = 16.0 * torch.finfo(self.dtype).eps * (lo.abs() + hi.abs() + (hi - lo))
+            box = torch.cat((lo - pad, hi + pad), -1)
+            boxes[level] = torch.where(empty, torch.full_like(box, float("nan")), box)
+            if level:
+                lo = lo.reshape(-1, B, 3).amin(1)
+                hi = hi.reshape(-1, B, 3).amax(1)
+        self.boxes = boxes
+
+    def search(self, origin, direction, chunk=1 << 16, max_pairs=1 << 20):
+        """Index of the nearest triangle hit by each ray (-1: none); no gradients.
+
+        origin, direction `[m, 3]` (converted to the BVH's dtype and device)."""
+        origin = _checks.points(origin, "origin").detach().to(self.device, self.dtype)
+        direction = _checks.points(direction, "direction").detach().to(self.device, self.dtype)
+        m = origin.shape[0]
+        out = torch.full((m,), -1, dtype=torch.long, device=self.device)
+        if self.count == 0:
+            return out
+        with torch.no_grad():
+            for start in range(0, m, chunk):
+                out[start:start + chunk] = self._search_chunk(origin[start:start + chunk], direction[start:start + chunk], max_pairs)
+        return out
+
+    def _search_chunk(self, origin, direction, max_pairs):
+        R = origin.shape[0]
+        B, L = self.branching, self.leaf_size
+        tiny = torch.finfo(self.dtype).tiny
+        inverse = 1.0 / torch.where(direction == 0, torch.full_like(direction, tiny), direction)
+        best_t = torch.full((R,), float("inf"), dtype=self.dtype, device=self.device)
+        best_i = torch.full((R,), torch.iinfo(torch.long).max, dtype=torch.long, device=self.device)
+        stack = [(0, torch.arange(R, device=self.device), torch.zeros(R, dtype=torch.long, device=self.device))]
+        # The root box first.
+        level, ray, node = stack.pop()
+        keep = self._enter(self.boxes[0][node], origin[ray], inverse[ray], best_t[ray])
+        stack.append((0, ray[keep], node[keep]))
+        arange_b = torch.arange(B, device=self.device)
+        while stack:
+            level, ray, node = stack.pop()
+            if ray.numel() == 0:
+                continue
+            if level == self.depth:
+                per = max(1, max_pairs // L)
+                for s in range(0, ray.numel(), per):
+                    r, n = ray[s:s + per], node[s:s + per]
+                    v = self.verts[n]  # [P, L, 3, 3]
+                    t, _, _ = kernels.triangle_intersect(origin[r][:, None], direction[r][:, None], v[:, :, 0], v[:, :, 1], v[:, :, 2])
+                    ids = self.ids[n]
+                    t = torch.where(ids >= 0, t, torch.full_like(t, float("inf")))
+                    _update_best(best_t, best_i, r[:, None].expand_as(ids).reshape(-1), t.reshape(-1), ids.reshape(-1))
+                continue
+            per = max(1, max_pairs // B)
+            if ray.numel() > per:
+                for s in range(ray.numel() - (ray.numel() - 1) % per - 1, -1, -per):
+                    stack.append((level, ray[s:s + per], node[s:s + per]))
+                continue
+            child = node[:, None] * B + arange_b  # [P, B]
+            keep = self._enter(self.boxes[level + 1][child], origin[ray][:, None], inverse[ray][:, None], best_t[ray][:, None])
+            pair, which = keep.nonzero(as_tuple=True)
+            stack.append((level + 1, ray[pair], child[pair, which]))
+        return torch.where(torch.isfinite(best_t), best_i, torch.full_like(best_i, -1))
+
+    @staticmethod
+    def _enter(box, origin, inverse, limit):
+        """Slab test: does the ray enter the box (widened, NaN = empty) before `limit`?"""
+        t0 = (box[..., :3] - origin) * inverse
+        t1 = (box[..., 3:] - origin) * inverse
+        near = torch.minimum(t0, t1).amax(-1)
+        far = torch.maximum(t0, t1).amin(-1)
+        far = far * (1.0 + 4.0 * torch.finfo(far.dtype).eps)
+        return (near <= far) & (far >= 0) & (near <= limit)
+
+
+def search_triangles(origin, direction, triangles, backend="auto"):
+    """Index of the nearest triangle hit by each ray (-1: none), without gradients.
+
+    origin, direction `[m, 3]`; triangles `[T, 3, 3]` or a `Mesh`."""
+    mesh = triangles if isinstance(triangles, Mesh) else _mesh_for(triangles, backend)
+    return mesh.search(Rays(_checks.points(origin, "origin"), _checks.points(direction, "direction")), backend)
+
+
+# ------------------------------------------------------- Odak-style adapters
+
+_MESHES = {}
+
+
+def _mesh_for(triangles, backend):
+    """A Mesh over a triangle tensor, cached by the tensor's identity and version so
+    that repeated calls with the same tensor reuse its acceleration structures."""
+    triangles = _triangle_soup(triangles)
+    key = id(triangles)
+    entry = _MESHES.get(key)
+    if entry is not None and entry[0]() is triangles:
+        mesh = entry[1]
+        mesh.backend = backend
+        return mesh
+    mesh = Mesh(triangles, None, backend)
+    for stale in [k for k, (ref, _) in _MESHES.items() if ref() is None]:
+        del _MESHES[stale]
+    try:
+        _MESHES[key] = (weakref.ref(triangles), mesh)
+    except TypeError:  # pragma: no cover
+        pass
+    return mesh
+
+
+def intersect_w_mesh(ray, triangles, backend="auto"):
+    """The nearest triangle in front of each ray (occlusion), differentiable.
+
+    ray `[m, 2, 3]` or `[2, 3]`; triangles `[T, 3, 3]` (or `[3, 3]`, or a `core.Mesh`).
+    `backend`: 'auto' (Embree on the CPU where installed, else the torch BVH), 'embree'
+    or 'torch'; all give the same triangles except for ties at shared edges.
+    Returns `(normal [m, 2, 3], distance [m], index [m], check [m])`: per ray the hit
+    point and the unit normal of the hit triangle (right-hand rule over its vertex
+    order, whichever side was hit), the distance along the ray (+inf for a miss), the
+    triangle's index (-1 for a miss) and the hit mask. For a miss the point is the
+    ray's start and the normal zero. Gradients reach the rays and the vertices.
+    """
+    ray = _checks.rays(ray)
+    mesh = triangles if isinstance(triangles, Mesh) else _mesh_for(triangles, backend)
+    hit = mesh.intersect(Rays.from_odak(ray), backend if not isinstance(triangles, Mesh) else None)
+    return torch.stack((hit.point, hit.normal), dim=1), hit.t, hit.index, hit.mask
+
+
+class planar_mesh:
+    """A height-field mirror of `2 * n0 * n1` triangles (Odak's `planar_mesh`).
+
+    size `[2]`: the extent in x and y; number_of_meshes `[2]`: squares per side (each
+    square is two triangles); angles `[3]` (degrees, about X then Y then Z, via
+    `rotate_points`) and offset `[3]` place the plane; heights `[n0 + 1, n1 + 1, 1]`:
+    the z of each grid point before the rotation, a trainable leaf tensor (zeros if not
+    given; a given leaf tensor is used as is, with `requires_grad` switched on). Lists
+    or tensors are accepted. Unlike Odak's version, `mirror` finds the nearest hit of
+    each ray with `intersect_w_mesh` instead of visiting every triangle.
+    """
+
+    def __init__(self, size=[1.0, 1.0], number_of_meshes=[10, 10], angles=[0.0, 0.0, 0.0], offset=[0.0, 0.0, 0.0],
+                 device=torch.device("cpu"), heights=None):
+        self.device = torch.device(device)
+        dtype = heights.dtype if isinstance(heights, torch.Tensor) and heights.is_floating_point() else torch.get_default_dtype()
+        like = torch.empty(0, dtype=dtype, device=self.device)
+        self.size = _checks.as_tensor(size, "size", like=like).to(self.device, dtype).reshape(-1)
+        if self.size.shape[0] != 2:
+            raise _checks.shape_error("size", "[2]", self.size)
+        try:
+            n = number_of_meshes.tolist() if isinstance(number_of_meshes, torch.Tensor) else list(number_of_meshes)
+            self.number_of_meshes = [int(n[0]), int(n[1])]
+            if len(n) != 2 or min(self.number_of_meshes) < 1 or any(float(a) != int(a) for a in n):
+                raise ValueError
+        except (TypeError, ValueError, IndexError):
+            raise ValueError(f"number_of_meshes: expected two positive integers, got {number_of_meshes!r}") from None
+        self.angles = _checks.as_tensor(angles, "angles", like=like).to(self.device, dtype).reshape(1, 3)
+        self.offset = _checks.as_tensor(offset, "offset", like=like).to(self.device, dtype).reshape(1, 3)
+        self.init_heights(heights)
+
+    def init_heights(self, heights=None):
+        """Set `self.heights` (zeros when None) and the grid it lives on."""
+        n0, n1 = self.number_of_meshes
+        dtype = self.size.dtype
+        if heights is None:
+            self.heights = torch.zeros((n0 + 1, n1 + 1, 1), dtype=dtype, device=self.device, requires_grad=True)
+        else:
+            heights = _checks.as_tensor(heights, "heights")
+            if tuple(heights.shape) not in ((n0 + 1, n1 + 1, 1), (n0 + 1, n1 + 1)):
+                raise _checks.shape_error("heights", f"[{n0 + 1}, {n1 + 1}, 1] (grid points, one more than number_of_meshes)", heights)
+            heights = heights.to(self.device)
+            if not heights.is_leaf:
+                heights = heights.detach().clone()
+            self.heights = heights.requires_grad_(True)
+        x = torch.linspace(-0.5, 0.5, n0 + 1, dtype=dtype, device=self.device) * self.size[0]
+        y = torch.linspace(-0.5, 0.5, n1 + 1, dtype=dtype, device=self.device) * self.size[1]
+        self.X, self.Y = torch.meshgrid(x, y, indexing="ij")
+        i, j = torch.meshgrid(torch.arange(n0, device=self.device), torch.arange(n1, device=self.device), indexing="ij")
+        i, j = i.reshape(-1), j.reshape(-1)
+        point = lambda a, b: a * (n1 + 1) + b
+        first = torch.stack((point(i + 1, j), point(i + 1, j + 1), point(i, j + 1)), 1)
+        second = torch.stack((point(i + 1, j), point(i, j + 1), point(i, j)), 1)
+        # Odak's order: all first triangles of the squares, then all second ones.
+        self.faces = torch.cat((first, second))
+
+    def save_heights(self, filename="heights.pt"):
+        """Save the heights with torch.save."""
+        torch.save(self.heights.detach().clone(), filename)
+
+    def get_vertices(self):
+        """Grid points `[(n0 + 1) * (n1 + 1), 3]`, rotated and moved (differentiable)."""
+        h = self.heights.reshape(self.X.shape)
+        points = torch.stack((self.X, self.Y, h), -1).reshape(-1, 3)
+        from .tools import rotate_points
+
+        points, _, _, _ = rotate_points(points, angles=self.angles, offset=self.offset)
+        return points
+
+    def get_mesh(self, backend="auto"):
+        """The mirror as a `core.Mesh` over the current heights."""
+        return Mesh(self.get_vertices(), self.faces, backend)
+
+    def get_triangles(self):
+        """Triangles `[2 * n0 * n1, 3, 3]`, rotated by `angles` and moved by `offset`; normals
+        (right-hand rule) along +z before the rotation."""
+        return self.get_vertices()[self.faces]
+
+    def mirror(self, rays, backend="auto"):
+        """Reflect rays `[m, 2, 3]` (or `[2, 3]`) off their nearest triangle.
+
+        Returns `(reflected_rays [k, 2, 3], reflected_normals [k, 2, 3])` for the k rays
+        that hit, in the rays' order: the reflected rays start at the hit points; the
+        normals are the hit points and the unit normals of the hit triangles."""
+        from .raytracing import reflect
+
+        rays = _checks.rays(rays)
+        normal, _, _, check = intersect_w_mesh(rays, self.get_mesh(backend))
+        normal = normal[check]
+        return reflect(rays[check], normal), normal
