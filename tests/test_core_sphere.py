@@ -54,8 +54,8 @@ def to64(x):
 
 
 def make_rays(origin, direction, dtype):
-    o = torch.as_tensor(np.asarray(origin, np.float64), dtype=dtype)
-    d = torch.as_tensor(np.asarray(direction, np.float64), dtype=dtype)
+    o = torch.tensor(np.array(origin, np.float64), dtype=dtype)
+    d = torch.tensor(np.array(direction, np.float64), dtype=dtype)
     return torch.stack((o, d), dim=1)
 
 
@@ -345,8 +345,12 @@ def test_start_on_rounded_surface_points(dtype):
     sphere = sphere_tensor(CENTER, RADIUS, dtype)
     _, _, distance, check = rt.intersect_w_sphere(make_rays(o, inward, dtype), sphere)
     assert bool(check.all())
-    np.testing.assert_allclose(to64(distance), 2 * r * np.cos(theta), rtol=0,
-                               atol=64 * EPS[dtype] * r / np.cos(theta))
+    # Truth for the rounded inputs: the far root (the near one is the start itself, ~eps away).
+    ray = make_rays(o, inward, dtype)
+    t1, t2, _ = ref_sphere(to64(ray[:, 0]), to64(ray[:, 1]), to64(sphere[0, :3]), float(sphere[0, 3]))
+    assert np.all(np.abs(t1) < 1e3 * EPS[dtype])
+    assert np.all(np.abs(to64(distance) - t2) <= 16 * EPS[dtype] * 2 * r)
+    assert np.all(np.abs(t2 - 2 * r * np.cos(theta)) <= 1e3 * EPS[dtype] * r / np.cos(theta))
     _, _, distance, check = rt.intersect_w_sphere(make_rays(o, -inward, dtype), sphere)
     assert not bool(check.any())
     assert bool(torch.isinf(distance).all())
@@ -413,7 +417,7 @@ def test_sphere_from_odak_rays_matches_intersect_w_sphere():
     o, d = random_batch(13, n=100)
     ray = make_rays(o, d, torch.float64)
     _, _, distance, check = rt.intersect_w_sphere(ray, sphere_tensor(CENTER, RADIUS, torch.float64))
-    hit = core.Sphere(list(CENTER), RADIUS).intersect(core.Rays.from_odak(ray))
+    hit = core.Sphere(torch.tensor(CENTER, dtype=torch.float64), RADIUS).intersect(core.Rays.from_odak(ray))
     t1, t2, h = ref_sphere(o, d, CENTER, RADIUS)
     expected = nearest_in_front(t1, t2)
     clear = np.abs(h - RADIUS) > 1e-9
