@@ -93,8 +93,11 @@ def sphere_intersect(origin, direction, center, radius):
     ff = dot(f, f)
     other = (ff - r2) / q
     near, far = torch.minimum(q, other), torch.maximum(q, other)
-    # Error of the roots: about eps * (|f|^2 + r^2) / |q| (the rounding of c, divided by q).
-    tolerance = (SELF_HIT_ULPS * input_eps) * (ff + r2) / q_abs
+    # Error of the roots: about eps * (|f|^2 + r^2) / |q| (the rounding of c, divided by q),
+    # plus that of a start point computed on the surface (a hit point), which is off it by
+    # the rounding of its coordinates, eps |origin|: c moves by 2 |f| eps |origin|.
+    scale = ff + r2 + 2.0 * ff.sqrt() * origin.abs().amax(-1)
+    tolerance = (SELF_HIT_ULPS * input_eps) * scale / q_abs
     real = disc >= 0
     use_near = real & (near > tolerance)
     hit = use_near | (real & (far > tolerance))
@@ -160,6 +163,9 @@ def triangle_intersect(origin, direction, v0, v1, v2):
     tsum = u * az + v * bz + w * cz
     t = safe_divide(tsum, det)
     zmax = torch.maximum(torch.maximum(az.abs(), bz.abs()), cz.abs())
+    # A start point computed on the surface (a hit point) is off it by the rounding of
+    # its coordinates: |origin| ulps, |sz| per unit of t. Below that a hit is the start.
+    zmax = zmax + origin.abs().amax(-1, keepdim=True) * sz.abs()
     hit = inside & (det != 0) & (t > SELF_HIT_ULPS * eps(t) * zmax)
     bary = torch.cat([safe_divide(u, det), safe_divide(v, det), safe_divide(w, det)], -1)
     hit = hit.squeeze(-1)
@@ -195,9 +201,12 @@ def refract_direction(direction, normal, n1, n2):
     n = n * flip.unsqueeze(-1)
     cos_i = cos_i * flip
     mu = torch.as_tensor(n1, dtype=d.dtype, device=d.device) / torch.as_tensor(n2, dtype=d.dtype, device=d.device)
-    # sin^2 from the cross product keeps its digits at near-normal incidence.
+    # 1 - mu^2 sin^2 from whichever of sin^2 (the cross product, exact near normal
+    # incidence) and cos^2 (exact near grazing) is the smaller: from sin^2 alone, the
+    # rounding near grazing is amplified by 1 / cos and an n1 = n2 ray deviates.
     cross = torch.linalg.cross(d, n)
-    k = 1.0 - mu * mu * dot(cross, cross)
+    sin2, cos2 = dot(cross, cross), cos_i * cos_i
+    k = torch.where(sin2 <= cos2, 1.0 - mu * mu * sin2, (1.0 - mu) * (1.0 + mu) + mu * mu * cos2)
     tir = k <= 0
     out = mu.unsqueeze(-1) * d + (mu * cos_i - safe_sqrt(k)).unsqueeze(-1) * n
     out = normalize(out)

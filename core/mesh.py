@@ -150,16 +150,17 @@ class Mesh:
         """The Embree scene of this mesh (built on first use)."""
         return self._cached("embree", lambda: EmbreeIndex(self.vertices, self.faces))
 
-    def bvh(self):
-        """The torch BVH of this mesh (built on first use)."""
-        return self._cached("bvh", lambda: TorchBVH(self.triangles.detach()))
+    def bvh(self, dtype=None):
+        """The torch BVH of this mesh in `dtype` (default the vertices'; built on first use)."""
+        dtype = dtype or self.dtype
+        return self._cached(("bvh", dtype), lambda: TorchBVH(self.triangles.detach().to(dtype)))
 
     def search(self, rays: Rays, backend=None):
         """Index of the nearest triangle hit by each ray (-1: none), without gradients."""
         backend = _backend(self.backend if backend is None else backend, self.device)
         with torch.no_grad():
             if backend == "torch":
-                return self.bvh().search(rays.origin, rays.direction)
+                return self.bvh(torch.promote_types(rays.dtype, self.dtype)).search(rays.origin, rays.direction)
             return _embree_search(self, rays.origin, rays.direction)
 
     def intersect(self, rays: Rays, backend=None) -> Hit:
@@ -175,16 +176,15 @@ class Mesh:
         backend = _backend(self.backend if backend is None else backend, self.device)
         with torch.no_grad():
             if backend == "torch":
-                index = self.bvh().search(rays.origin, rays.direction)
-                return hit_on_triangles(rays, triangles, index)
-            index, embree_t = _embree_candidates(self, rays.origin, rays.direction)
-        hit = hit_on_triangles(rays, triangles, index)
+                return _hits(rays, triangles, self.bvh(dtype).search(rays.origin, rays.direction))
+            index, embree_t = _embree_candidates(self, rays.origin.detach(), rays.direction.detach())
+        hit = _hits(rays, triangles, index)
         disputed = (index >= 0) & ~hit.mask
         if bool(disputed.any()):
             rows = disputed.nonzero().squeeze(1)
             with torch.no_grad():
-                settled = _settle(self, rays.origin[rows], rays.direction[rows], embree_t[rows])
-            again = hit_on_triangles(rays.select(rows), triangles, settled)
+                settled = _settle(self, rays.origin[rows].detach(), rays.direction[rows].detach(), embree_t[rows.cpu()], index[rows])
+            again = _hits(rays.select(rows), triangles, settled)
             hit = Hit(*(getattr(hit, name).index_put((rows,), getattr(again, name))
                         for name in ("t", "point", "normal", "mask", "front", "index")))
         return hit
@@ -229,12 +229,29 @@ def _pool():
     return _POOL
 
 
+# The second look that catches rays Embree lets through at a vertex: the ray is moved
+# sideways by JITTER times its hit point's coordinates (2**5 float32 units in the last
+# place) and asked whether anything is hit before its first hit, less
+# OCCLUSION_MARGIN jitters or OCCLUSION_RELATIVE of the distance.
+JITTER = 2.0 ** -18
+OCCLUSION_MARGIN = 64.0
+OCCLUSION_RELATIVE = 2.0 ** -12
+
+
 class EmbreeIndex:
-    """An Embree scene (float32, robust mode: watertight at shared edges) over a mesh.
+    """An Embree scene (float32, robust mode) over a mesh.
 
     `vertices` `[V, 3]` and `faces` `[F, 3]`, or a soup `[F, 3, 3]` with `faces=None`.
     Degenerate and non-finite triangles are never hit. Building copies the geometry and
-    commits the scene.
+    commits the scene (Embree builds its hierarchy at the commit).
+
+    Embree's robust mode is watertight along shared edges but not quite at shared
+    vertices: a ray through a vertex can miss every triangle around it (about one
+    vertex in a hundred on an icosphere, for rays aimed at them). `query(verify=True)`
+    therefore looks a second time, with each ray moved sideways by a few dozen float32
+    units in the last place, and asks Embree whether that ray is stopped before the
+    first one's hit (an occlusion query); rays where it is are flagged for the exact
+    search.
     """
 
     def __init__(self, vertices, faces=None):
@@ -252,14 +269,16 @@ class EmbreeIndex:
             f = faces.detach().to("cpu", torch.int32).contiguous().numpy()
             self.count = f.shape[0]
             self._geometry = _embree_mesh.TriangleMesh(self.scene, v, f)
-        # The scene is committed (the hierarchy built) on its first query: do it now.
         one = np.zeros((1, 3), np.float32)
         self.scene.run(one, one + np.float32([0, 0, 1]), output=1)
 
-    def query(self, origin, direction, threads=None):
-        """Nearest hit per ray in float32: `(primitive [m] int64, -1 for a miss; t [m] float32, inf for a miss)`.
+    def query(self, origin, direction, verify=True, threads=None):
+        """Nearest hit per ray in float32, the rays split over threads.
 
-        origin, direction: tensors or arrays `[m, 3]`. The rays are split over threads.
+        origin, direction: tensors or arrays `[m, 3]`. Returns CPU tensors
+        `(primitive [m] int64, -1 for a miss; t [m] float32, inf for a miss; doubt [m] bool)`,
+        `doubt` marking rays that the second look (see the class notes) finds stopped
+        earlier; all False without `verify`.
         """
         import numpy as np
 
@@ -268,24 +287,45 @@ class EmbreeIndex:
         m = o.shape[0]
         prim = np.empty(m, np.int64)
         t = np.empty(m, np.float32)
+        doubt = np.zeros(m, bool)
         if m == 0:
-            return torch.from_numpy(prim), torch.from_numpy(t)
+            return torch.from_numpy(prim), torch.from_numpy(t), torch.from_numpy(doubt)
         threads = threads or (os.cpu_count() or 1)
         parts = max(1, min(threads, m // 4096))
         bounds = [round(i * m / parts) for i in range(parts + 1)]
 
         def work(i):
             lo, hi = bounds[i], bounds[i + 1]
-            out = self.scene.run(o[lo:hi], d[lo:hi], query="INTERSECT", output=1)
-            p = out["primID"].astype(np.int64)
-            prim[lo:hi] = np.where(out["geomID"] >= 0, p, -1)
-            t[lo:hi] = np.where(prim[lo:hi] >= 0, out["tfar"], np.inf)
+            oo, dd = o[lo:hi], d[lo:hi]
+            out = self.scene.run(oo, dd, query="INTERSECT", output=1)
+            hit = out["geomID"] >= 0
+            prim[lo:hi] = np.where(hit, out["primID"], -1)
+            tt = np.where(hit, out["tfar"], np.float32(np.inf))
+            t[lo:hi] = tt
+            if verify:
+                # Sideways: along d x e_k, e_k the axis d is least aligned with.
+                k = np.abs(dd).argmin(1)
+                side = np.zeros_like(dd)
+                rows = np.arange(dd.shape[0])
+                side[rows, (k + 2) % 3] = dd[rows, (k + 1) % 3]
+                side[rows, (k + 1) % 3] = -dd[rows, (k + 2) % 3]
+                side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), np.float32(1e-30))
+                where = np.abs(oo + np.where(hit, tt, 0)[:, None] * dd).max(1) + np.abs(oo).max(1)
+                shift = np.float32(JITTER) * where
+                limit = np.where(hit, tt - np.maximum(np.float32(OCCLUSION_RELATIVE) * tt, np.float32(OCCLUSION_MARGIN) * shift),
+                                 np.float32(3e38))
+                ask = limit > 0
+                moved = np.ascontiguousarray(oo[ask] + shift[ask, None] * side[ask])
+                if moved.shape[0]:
+                    stopped = self.scene.run(moved, np.ascontiguousarray(dd[ask]), dists=np.ascontiguousarray(limit[ask], np.float32),
+                                             query="OCCLUDED")
+                    doubt[lo:hi][ask] = stopped >= 0
 
         if parts == 1:
             work(0)
         else:
             list(_pool().map(work, range(parts)))
-        return torch.from_numpy(prim), torch.from_numpy(t)
+        return torch.from_numpy(prim), torch.from_numpy(t), torch.from_numpy(doubt)
 
 
 def _as_float32_array(value):
@@ -296,46 +336,68 @@ def _as_float32_array(value):
     return np.ascontiguousarray(value, dtype=np.float32)
 
 
-def _embree_candidates(mesh, origin, direction):
-    """Embree's choice per ray (on the rays' device) and its float32 distance (CPU)."""
-    index, t = mesh.embree().query(origin, direction)
-    return index.to(origin.device), t
-
-
-def _kernel_hits(origin, direction, triangles, index):
-    """Kernel hit mask of each ray with its candidate (-1: no candidate)."""
+def _judge(origin, direction, triangles, index):
+    """The kernel on each ray's candidate (-1: none): `(hit, near)`, where `near` marks
+    candidates the ray passes inside of but too close to its start (or behind it) to
+    count, i.e. the surface the ray leaves."""
     chosen = triangles[index.clamp(min=0)]
-    _, _, hit = kernels.triangle_intersect(origin, direction, chosen[:, 0], chosen[:, 1], chosen[:, 2])
-    return hit & (index >= 0)
+    _, bary, hit = kernels.triangle_intersect(origin, direction, chosen[:, 0], chosen[:, 1], chosen[:, 2])
+    valid = index >= 0
+    inside = (bary >= 0).all(-1) & valid
+    return hit & valid, inside & ~hit
 
 
-def _settle(mesh, origin, direction, embree_t):
-    """The kernel's nearest triangle for rays whose Embree candidate the kernel rejected."""
+def _embree_candidates(mesh, origin, direction):
+    """Embree's choice per ray (on the rays' device), its float32 distance (CPU); rays the
+    second look doubts are settled by the exact search here."""
+    index, t, doubt = mesh.embree().query(origin, direction)
+    index = index.to(origin.device)
+    if bool(doubt.any()):
+        rows = doubt.nonzero().squeeze(1).to(origin.device)
+        index[rows] = _exact_search(mesh, origin[rows], direction[rows])
+        t[doubt] = 0.0
+    return index, t
+
+
+def _settle(mesh, origin, direction, embree_t, index):
+    """The kernel's nearest triangle for rays whose Embree candidate the kernel rejects.
+
+    A candidate the ray passes inside of but too near its start is the surface the ray
+    leaves: Embree is asked again from a little further on (RETRIES times, the step
+    growing). A candidate the ray misses by a hair (float32 and the caller's precision
+    judge an edge differently) is settled by the exact torch search, as are rays still
+    stuck after the retries. A retried ray that Embree finds to miss everything is a
+    miss."""
     triangles = mesh.triangles.detach().to(origin.dtype)
-    result = torch.full((origin.shape[0],), -1, dtype=torch.long, device=origin.device)
-    open_rows = torch.arange(origin.shape[0], device=origin.device)
-    t = embree_t.to(torch.float64)
-    scale = origin.detach().abs().amax(-1).to("cpu", torch.float64)
+    device = origin.device
+    result = torch.full((origin.shape[0],), -1, dtype=torch.long, device=device)
+    _, near = _judge(origin, direction, triangles, index)
+    exact = [(~near).nonzero().squeeze(1)]
+    rows = near.nonzero().squeeze(1)
+    t = embree_t.to(torch.float64)[near.cpu()]
+    scale = origin[rows].detach().abs().amax(-1).to("cpu", torch.float64)
     ulps = RETRY_ULPS
-    # A ray leaving a surface: ask Embree again from a little further on.
-    for _ in range(RETRIES):
-        if open_rows.numel() == 0:
+    for attempt in range(RETRIES):
+        if rows.numel() == 0:
             break
         step = t + ulps * torch.finfo(torch.float32).eps * (scale + t.abs())
-        moved = origin[open_rows] + step.to(origin.device, origin.dtype).unsqueeze(-1) * direction[open_rows]
-        index, t_new = mesh.embree().query(moved, direction[open_rows])
-        index = index.to(origin.device)
-        ok = _kernel_hits(origin[open_rows], direction[open_rows], triangles, index)
-        result[open_rows[ok]] = index[ok]
-        # Rays Embree now finds to miss everything stay open: the exact search decides.
-        keep = ~ok.cpu()
-        t = (step + t_new.to(torch.float64))[keep]
-        t = torch.where(torch.isfinite(t), t, step[keep])
-        scale = scale[keep]
-        open_rows = open_rows[keep.to(origin.device)]
+        moved = origin[rows] + step.to(device, origin.dtype).unsqueeze(-1) * direction[rows]
+        candidate, t_new, doubt = mesh.embree().query(moved, direction[rows])
+        candidate = candidate.to(device)
+        hit, near = _judge(origin[rows], direction[rows], triangles, candidate)
+        doubt = doubt.to(device)
+        hit, near = hit & ~doubt, near & ~doubt
+        result[rows[hit]] = candidate[hit]
+        lateral = ~hit & ~near & ((candidate >= 0) | doubt)
+        exact.append(rows[lateral])
+        if attempt == RETRIES - 1:
+            exact.append(rows[near])
+        keep = near.cpu()
+        t, scale, rows = (step + t_new.to(torch.float64))[keep], scale[keep], rows[near]
         ulps *= 16.0
-    if open_rows.numel():
-        result[open_rows] = _exact_search(mesh, origin[open_rows], direction[open_rows])
+    exact = torch.cat(exact)
+    if exact.numel():
+        result[exact] = _exact_search(mesh, origin[exact], direction[exact])
     return result
 
 
@@ -343,18 +405,37 @@ def _exact_search(mesh, origin, direction):
     """The kernel's nearest triangle by brute force for a few rays, else by the BVH."""
     if origin.shape[0] * len(mesh) <= (1 << 22) or len(mesh) <= 64:
         return brute_force_search(origin, direction, mesh.triangles.detach().to(origin.dtype))
-    return mesh.bvh().search(origin, direction)
+    return mesh.bvh(origin.dtype).search(origin, direction)
 
 
 def _embree_search(mesh, origin, direction):
+    """Embree candidates, checked by the kernel and settled where it disagrees."""
+    dtype = torch.promote_types(origin.dtype, mesh.dtype)
+    origin, direction = origin.to(dtype), direction.to(dtype)
     index, t = _embree_candidates(mesh, origin, direction)
-    triangles = mesh.triangles.detach().to(torch.promote_types(origin.dtype, mesh.dtype))
-    origin, direction = origin.to(triangles.dtype), direction.to(triangles.dtype)
-    disputed = (index >= 0) & ~_kernel_hits(origin, direction, triangles, index)
+    triangles = mesh.triangles.detach().to(dtype)
+    hit, _ = _judge(origin, direction, triangles, index)
+    disputed = (index >= 0) & ~hit
     if bool(disputed.any()):
         rows = disputed.nonzero().squeeze(1)
-        index[rows] = _settle(mesh, origin[rows], direction[rows], t[rows.cpu()])
+        index[rows] = _settle(mesh, origin[rows], direction[rows], t[rows.cpu()], index[rows])
     return index
+
+
+def _hits(rays, triangles, index):
+    """`hit_on_triangles` for the rays with a candidate only; misses filled in."""
+    rows = (index >= 0).nonzero().squeeze(1)
+    if rows.numel() == index.numel():
+        return hit_on_triangles(rays, triangles, index)
+    m = len(rays)
+    sub = hit_on_triangles(rays.select(rows), triangles, index[rows])
+    o = rays.origin
+    return Hit(torch.full((m,), float("inf"), dtype=o.dtype, device=o.device).index_put((rows,), sub.t),
+               o.index_put((rows,), sub.point),
+               torch.zeros_like(o).index_put((rows,), sub.normal),
+               torch.zeros(m, dtype=torch.bool, device=o.device).index_put((rows,), sub.mask),
+               torch.zeros(m, dtype=torch.bool, device=o.device).index_put((rows,), sub.front),
+               torch.full((m,), -1, dtype=torch.long, device=o.device).index_put((rows,), sub.index))
 
 
 # ----------------------------------------------------------------- torch search
@@ -392,79 +473,79 @@ def brute_force_search(origin, direction, triangles, tile=1 << 20):
     return torch.where(torch.isfinite(best_t), best_i, torch.full_like(best_i, -1))
 
 
-def _spread_bits(x):
-    """Insert two zero bits between the low 21 bits of each integer (for Morton codes)."""
-    x = x & 0x1FFFFF
-    x = (x | (x << 32)) & 0x1F00000000FFFF
-    x = (x | (x << 16)) & 0x1F0000FF0000FF
-    x = (x | (x << 8)) & 0x100F00F00F00F00F
-    x = (x | (x << 4)) & 0x10C30C30C30C30C3
-    x = (x | (x << 2)) & 0x1249249249249249
-    return x
-
-
 class TorchBVH:
     """A bounding volume hierarchy over a triangle soup `[T, 3, 3]`, searched in torch.
 
-    Built on the triangles' device: the triangles are sorted along a Morton curve of
-    their centroids (63-bit codes) and grouped `leaf_size` to a leaf; the leaves form
-    the bottom of a complete `branching`-ary tree whose boxes are reduced level by level
-    (no Python loop over triangles). Boxes are widened by a few units in the last place,
-    so that a ray the kernel counts as a hit is never culled. The search walks all rays
-    of a chunk down the tree together, one level per step, as a list of (ray, node)
-    pairs; lists longer than `max_pairs` are split and walked depth first, and boxes
-    farther than a ray's nearest hit so far are dropped. Memory stays bounded by
-    `chunk` rays and `max_pairs` pairs whatever the scene. Leaves are tested with
+    Built on the triangles' device, top down and level by level with no Python loop
+    over triangles: the triangles (padded to `leaf_size * 2**depth` slots) are split at
+    every level into two halves of equal count along the longest axis of each node's
+    centroid bounds (an object-median split: one row-wise sort per level), which makes
+    a complete binary tree stored implicitly (node k of a level covers a fixed slot
+    range). Boxes are reduced bottom up and widened by a few units in the last place,
+    so that no ray the kernel counts as a hit is culled; empty boxes are NaN and never
+    entered. The search walks the rays of a chunk down the tree together, every
+    `stride` binary levels per step (a 2**stride-ary tree), as a list of (ray, node)
+    pairs, splitting lists longer than `max_pairs` (memory stays bounded by `chunk` rays
+    and `max_pairs` pairs whatever the scene); then each ray's leaves are tested in
+    order of the distance at which the ray enters them, a few per round, until the
+    nearest hit so far is nearer than the next box. Leaves are tested with
     `core.kernels.triangle_intersect`; the nearest hit wins, ties go to the lowest index.
     """
 
-    def __init__(self, triangles, leaf_size=8, branching=4):
+    def __init__(self, triangles, leaf_size=4, stride=2, ordered_levels=4):
         triangles = _triangle_soup(triangles).detach()
         self.dtype, self.device = triangles.dtype, triangles.device
         self.count = count = triangles.shape[0]
-        self.leaf_size, self.branching = int(leaf_size), int(branching)
-        if self.leaf_size < 1 or self.branching < 2:
-            raise ValueError(f"leaf_size >= 1 and branching >= 2 expected, got {leaf_size}, {branching}")
-        L, B = self.leaf_size, self.branching
-        finite = torch.isfinite(triangles).all(dim=(1, 2))
-        centroid = torch.where(finite[:, None], triangles.mean(1), torch.zeros((), dtype=self.dtype, device=self.device))
-        if count:
-            lo, hi = centroid[finite].amin(0) if finite.any() else centroid.amin(0), centroid[finite].amax(0) if finite.any() else centroid.amax(0)
-            cell = ((centroid - lo) / torch.clamp(hi - lo, min=torch.finfo(self.dtype).tiny) * (2 ** 21 - 1))
-            q = cell.clamp(0, 2 ** 21 - 1).long()
-            code = _spread_bits(q[:, 0]) | (_spread_bits(q[:, 1]) << 1) | (_spread_bits(q[:, 2]) << 2)
-            order = torch.argsort(code, stable=True)
-        else:
-            order = torch.zeros(0, dtype=torch.long, device=self.device)
-        leaves = max(1, math.ceil(count / L))
-        self.depth = depth = max(0, math.ceil(math.log(leaves, B) - 1e-9)) if leaves > 1 else 0
-        while B ** depth < leaves:
+        self.leaf_size, self.stride = int(leaf_size), int(stride)
+        if self.leaf_size < 1 or self.stride < 1:
+            raise ValueError(f"leaf_size >= 1 and stride >= 1 expected, got {leaf_size}, {stride}")
+        L = self.leaf_size
+        depth = 0
+        while (L << depth) < count:
             depth += 1
         self.depth = depth
-        slots = (B ** depth) * L
-        ids = torch.full((slots,), -1, dtype=torch.long, device=self.device)
-        ids[:count] = order
-        self.ids = ids.reshape(-1, L)  # [leaves, L] original triangle index, -1 for padding
-        verts = torch.zeros((slots, 3, 3), dtype=self.dtype, device=self.device)
-        verts[:count] = triangles[order]
-        self.verts = verts.reshape(-1, L, 3, 3)
-        # Leaf boxes over the real triangles; empty boxes become NaN (never entered).
-        valid = (ids >= 0) & torch.cat((finite[order], torch.zeros(slots - count, dtype=torch.bool, device=self.device)))
+        slots = L << depth
+        finite = torch.isfinite(triangles).all(dim=(1, 2))
         inf = torch.tensor(float("inf"), dtype=self.dtype, device=self.device)
+        centroid = torch.full((slots, 3), float("inf"), dtype=self.dtype, device=self.device)
+        centroid[:count] = torch.where(finite[:, None], triangles.mean(1), inf)
+        perm = torch.arange(slots, device=self.device)
+        for level in range(depth):
+            rows = 1 << level
+            c = centroid[perm].reshape(rows, -1, 3)
+            real = torch.isfinite(c).all(-1, keepdim=True)
+            lo = torch.where(real, c, inf).amin(1)
+            hi = torch.where(real, c, -inf).amax(1)
+            axis = torch.nan_to_num(hi - lo, nan=-1.0, neginf=-1.0).argmax(-1)  # [rows]
+            key = c.gather(2, axis.view(rows, 1, 1).expand(rows, c.shape[1], 1)).squeeze(2)
+            order = key.sort(dim=1, stable=True).indices
+            perm = perm.reshape(rows, -1).gather(1, order).reshape(-1)
+        ids = torch.where(perm < count, perm, torch.full_like(perm, -1))
+        # Triangles with a non-finite vertex are never hit (as in Embree).
+        ids = torch.where(ids >= 0, torch.where(finite[ids.clamp(min=0)], ids, torch.full_like(ids, -1)), ids)
+        self.ids = ids.reshape(-1, L)  # [leaves, L]: the original triangle index, -1 for padding
+        verts = torch.zeros((slots, 3, 3), dtype=self.dtype, device=self.device)
+        verts[ids >= 0] = triangles[ids[ids >= 0]]
+        self.verts = verts.reshape(-1, L, 3, 3)
+        valid = ids >= 0
         lo = torch.where(valid[:, None], verts.amin(1), inf).reshape(-1, L, 3).amin(1)
         hi = torch.where(valid[:, None], verts.amax(1), -inf).reshape(-1, L, 3).amax(1)
-        boxes = [None] * (depth + 1)
+        # The binary levels the search visits: the leaves, then every `stride` up, and the root.
+        self.levels = sorted({0} | set(range(depth, -1, -self.stride)))
+        # From this step on, each ray's nearest box is walked first (see _search_chunk).
+        self.ordered_from = max(1, len(self.levels) - 1 - int(ordered_levels))
+        self.boxes = {}
         for level in range(depth, -1, -1):
-            empty = ~(lo <= hi).all(-1, keepdim=True)
-            pad = 16.0 * torch.finfo(self.dtype).eps * (lo.abs() + hi.abs() + (hi - lo))
-            box = torch.cat((lo - pad, hi + pad), -1)
-            boxes[level] = torch.where(empty, torch.full_like(box, float("nan")), box)
+            if level in self.levels:
+                empty = ~(lo <= hi).all(-1, keepdim=True)
+                pad = 16.0 * torch.finfo(self.dtype).eps * (lo.abs() + hi.abs())
+                box = torch.cat((lo - pad, hi + pad), -1)
+                self.boxes[level] = torch.where(empty, torch.full_like(box, float("nan")), box)
             if level:
-                lo = lo.reshape(-1, B, 3).amin(1)
-                hi = hi.reshape(-1, B, 3).amax(1)
-        self.boxes = boxes
+                lo = lo.reshape(-1, 2, 3).amin(1)
+                hi = hi.reshape(-1, 2, 3).amax(1)
 
-    def search(self, origin, direction, chunk=1 << 16, max_pairs=1 << 20):
+    def search(self, origin, direction, chunk=1 << 16, max_pairs=1 << 20, per_round=2):
         """Index of the nearest triangle hit by each ray (-1: none); no gradients.
 
         origin, direction `[m, 3]` (converted to the BVH's dtype and device)."""
@@ -476,56 +557,99 @@ class TorchBVH:
             return out
         with torch.no_grad():
             for start in range(0, m, chunk):
-                out[start:start + chunk] = self._search_chunk(origin[start:start + chunk], direction[start:start + chunk], max_pairs)
+                out[start:start + chunk] = self._search_chunk(origin[start:start + chunk], direction[start:start + chunk],
+                                                              max_pairs, per_round)
         return out
 
-    def _search_chunk(self, origin, direction, max_pairs):
+    def _search_chunk(self, origin, direction, max_pairs, per_round):
         R = origin.shape[0]
-        B, L = self.branching, self.leaf_size
         tiny = torch.finfo(self.dtype).tiny
         inverse = 1.0 / torch.where(direction == 0, torch.full_like(direction, tiny), direction)
         best_t = torch.full((R,), float("inf"), dtype=self.dtype, device=self.device)
         best_i = torch.full((R,), torch.iinfo(torch.long).max, dtype=torch.long, device=self.device)
-        stack = [(0, torch.arange(R, device=self.device), torch.zeros(R, dtype=torch.long, device=self.device))]
-        # The root box first.
-        level, ray, node = stack.pop()
-        keep = self._enter(self.boxes[0][node], origin[ray], inverse[ray], best_t[ray])
-        stack.append((0, ray[keep], node[keep]))
-        arange_b = torch.arange(B, device=self.device)
+        ray = torch.arange(R, device=self.device)
+        node = torch.zeros(R, dtype=torch.long, device=self.device)
+        keep, near = self._enter(self.boxes[0][node], origin, inverse)
+        stack = [(0, ray[keep], node[keep], near[keep])]
+        last = len(self.levels) - 1
         while stack:
-            level, ray, node = stack.pop()
+            index, ray, node, near = stack.pop()
+            if index:
+                alive = (near <= best_t.index_select(0, ray)).nonzero().squeeze(1)
+                if alive.numel() < ray.numel():
+                    ray, node, near = ray.index_select(0, alive), node.index_select(0, alive), near.index_select(0, alive)
             if ray.numel() == 0:
                 continue
-            if level == self.depth:
-                per = max(1, max_pairs // L)
-                for s in range(0, ray.numel(), per):
-                    r, n = ray[s:s + per], node[s:s + per]
-                    v = self.verts[n]  # [P, L, 3, 3]
-                    t, _, _ = kernels.triangle_intersect(origin[r][:, None], direction[r][:, None], v[:, :, 0], v[:, :, 1], v[:, :, 2])
-                    ids = self.ids[n]
-                    t = torch.where(ids >= 0, t, torch.full_like(t, float("inf")))
-                    _update_best(best_t, best_i, r[:, None].expand_as(ids).reshape(-1), t.reshape(-1), ids.reshape(-1))
+            if index == last:
+                self._test_leaves(origin, direction, ray, node, near, best_t, best_i, max_pairs, per_round)
                 continue
-            per = max(1, max_pairs // B)
+            fan = 1 << (self.levels[index + 1] - self.levels[index])
+            per = max(1, max_pairs // fan)
             if ray.numel() > per:
-                for s in range(ray.numel() - (ray.numel() - 1) % per - 1, -1, -per):
-                    stack.append((level, ray[s:s + per], node[s:s + per]))
+                for s in reversed(range(0, ray.numel(), per)):
+                    stack.append((index, ray[s:s + per], node[s:s + per], near[s:s + per]))
                 continue
-            child = node[:, None] * B + arange_b  # [P, B]
-            keep = self._enter(self.boxes[level + 1][child], origin[ray][:, None], inverse[ray][:, None], best_t[ray][:, None])
-            pair, which = keep.nonzero(as_tuple=True)
-            stack.append((level + 1, ray[pair], child[pair, which]))
+            child = node[:, None] * fan + torch.arange(fan, device=self.device)
+            boxes = self.boxes[self.levels[index + 1]].view(-1, fan, 6).index_select(0, node)
+            keep, near = self._enter(boxes, origin.index_select(0, ray)[:, None], inverse.index_select(0, ray)[:, None])
+            keep &= near <= best_t.index_select(0, ray)[:, None]
+            flat = keep.view(-1).nonzero().squeeze(1)
+            ray, child, near = ray.index_select(0, flat // fan), child.view(-1).index_select(0, flat), near.view(-1).index_select(0, flat)
+            if index + 1 >= self.ordered_from and index + 1 < last:
+                # Each ray's nearest box first: its hit then culls the boxes behind it.
+                nearest = torch.full((R,), float("inf"), dtype=near.dtype, device=self.device)
+                nearest.scatter_reduce_(0, ray, near, reduce="amin")
+                first = near <= nearest.index_select(0, ray)
+                for part in ((~first).nonzero().squeeze(1), first.nonzero().squeeze(1)):
+                    stack.append((index + 1, ray.index_select(0, part), child.index_select(0, part), near.index_select(0, part)))
+            else:
+                stack.append((index + 1, ray, child, near))
         return torch.where(torch.isfinite(best_t), best_i, torch.full_like(best_i, -1))
 
+    def _test_leaves(self, origin, direction, leaf_ray, leaf, near, best_t, best_i, max_pairs, per_round):
+        """Each ray's leaves, nearest box first, `per_round` at a time, until its nearest
+        hit is nearer than its next box."""
+        order = near.argsort()
+        order = order[leaf_ray[order].argsort(stable=True)]
+        leaf_ray, leaf, near = leaf_ray[order], leaf[order], near[order]
+        rays, counts = torch.unique_consecutive(leaf_ray, return_counts=True)
+        first = torch.cumsum(counts, 0) - counts
+        step = 0
+        while rays.numel():
+            slot = first[:, None] + step + torch.arange(per_round, device=self.device)
+            ok = slot < (first + counts)[:, None]
+            slot = slot.clamp(max=leaf.numel() - 1)
+            ok &= near[slot] <= best_t[rays][:, None]
+            pick = slot[ok]
+            self._test(origin, direction, leaf_ray[pick], leaf[pick], best_t, best_i, max_pairs)
+            step += per_round
+            rest = step < counts
+            rays, counts, first = rays[rest], counts[rest], first[rest]
+            if rays.numel():
+                rest = near[first + step] <= best_t[rays]
+                rays, counts, first = rays[rest], counts[rest], first[rest]
+
+    def _test(self, origin, direction, ray, leaf, best_t, best_i, max_pairs):
+        """Test the triangles of leaf `leaf[k]` against ray `ray[k]`; fold into the best."""
+        L = self.leaf_size
+        per = max(1, max_pairs // L)
+        for s in range(0, ray.numel(), per):
+            r, n = ray[s:s + per], leaf[s:s + per]
+            v = self.verts[n]  # [P, L, 3, 3]
+            t, _, _ = kernels.triangle_intersect(origin[r][:, None], direction[r][:, None], v[:, :, 0], v[:, :, 1], v[:, :, 2])
+            ids = self.ids[n]
+            t = torch.where(ids >= 0, t, torch.full_like(t, float("inf")))
+            _update_best(best_t, best_i, r[:, None].expand_as(ids).reshape(-1), t.reshape(-1), ids.reshape(-1))
+
     @staticmethod
-    def _enter(box, origin, inverse, limit):
-        """Slab test: does the ray enter the box (widened, NaN = empty) before `limit`?"""
+    def _enter(box, origin, inverse):
+        """Slab test: `(enters, entry distance)` of each ray and box (widened; NaN = empty)."""
         t0 = (box[..., :3] - origin) * inverse
         t1 = (box[..., 3:] - origin) * inverse
         near = torch.minimum(t0, t1).amax(-1)
         far = torch.maximum(t0, t1).amin(-1)
         far = far * (1.0 + 4.0 * torch.finfo(far.dtype).eps)
-        return (near <= far) & (far >= 0) & (near <= limit)
+        return (near <= far) & (far >= 0), near
 
 
 def search_triangles(origin, direction, triangles, backend="auto"):
@@ -575,7 +699,7 @@ def intersect_w_mesh(ray, triangles, backend="auto"):
     """
     ray = _checks.rays(ray)
     mesh = triangles if isinstance(triangles, Mesh) else _mesh_for(triangles, backend)
-    hit = mesh.intersect(Rays.from_odak(ray), backend if not isinstance(triangles, Mesh) else None)
+    hit = mesh.intersect(Rays.from_odak(ray), None if isinstance(triangles, Mesh) and backend == "auto" else backend)
     return torch.stack((hit.point, hit.normal), dim=1), hit.t, hit.index, hit.mask
 
 

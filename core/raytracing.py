@@ -125,11 +125,11 @@ def get_triangle_normal(triangle, triangle_center=None):
     return torch.stack((center, normal), dim=-2)
 
 
-def _one_triangle(triangle):
-    triangle = _triangles(triangle, "triangle")
+def _one_triangle(triangle, name="triangle"):
+    triangle = _triangles(triangle, name)
     if triangle.ndim == 3:
         if triangle.shape[0] != 1:
-            raise _checks.shape_error("triangle", "[3, 3] or [1, 3, 3] (use intersect_w_mesh for many)", triangle)
+            raise _checks.shape_error(name, "[3, 3] or [1, 3, 3] (use intersect_w_mesh for many)", triangle)
         triangle = triangle[0]
     return triangle
 
@@ -141,10 +141,16 @@ def intersect_w_surface(ray, points):
     normal, and the distance along each ray. Rays parallel to the plane give NaN.
     """
     ray = _checks.rays(ray)
-    triangle = _one_triangle(points)
+    triangle = _one_triangle(points, "points")
     normal = kernels.triangle_normal(triangle[0], triangle[1], triangle[2])
-    distance, _ = kernels.plane_intersect(ray[:, 0], ray[:, 1], triangle[0], normal)
-    hit = ray[:, 0] + distance.unsqueeze(-1) * ray[:, 1]
+    # NaN (a zero-area triangle's normal, a parallel ray's distance) is put into the
+    # outputs with torch.where, never multiplied in: 0 * NaN would reach the gradients.
+    has_plane = ~torch.isnan(normal).any(-1)
+    distance, den = kernels.plane_intersect(ray[:, 0], ray[:, 1], triangle[0],
+                                            torch.where(has_plane, normal, torch.zeros_like(normal)))
+    meets = (den != 0).unsqueeze(-1)
+    hit = ray[:, 0] + torch.where(meets[:, 0], distance, torch.zeros_like(distance)).unsqueeze(-1) * ray[:, 1]
+    hit = torch.where(meets, hit, torch.full_like(hit, float("nan")))
     return torch.stack((hit, normal.expand_as(hit)), dim=1), distance.unsqueeze(-1)
 
 

@@ -14,9 +14,6 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-# The core tests use small tensors; extra threads only add overhead.
-torch.set_num_threads(min(2, torch.get_num_threads()))
-
 FLOAT_DTYPES = [torch.float32, torch.float64]
 
 

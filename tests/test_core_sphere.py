@@ -331,29 +331,62 @@ def test_start_on_surface_pointing_inward_hits_far_side(dtype):
     np.testing.assert_allclose(to64(distance), 2 * radius * cos_actual, rtol=0, atol=32 * EPS[dtype] * radius)
 
 
-def test_start_on_rounded_surface_points(dtype):
-    """Start points on the surface only to the dtype's rounding: inward rays hit the far
-    side (2 r cos theta), outward rays hit nothing (a ray leaving a surface)."""
+SURFACE_SPHERES = [(CENTER, RADIUS), ((1000.0, 0.0, 0.0), 1.0), ((0.0, -1e4, 0.0), 10.0), ((300.0, 200.0, -100.0), 0.5)]
+
+
+@pytest.mark.parametrize("center, radius", SURFACE_SPHERES, ids=["near-origin", "x1000", "y-1e4", "offset"])
+def test_start_on_rounded_surface_points(center, radius, dtype):
+    """Start points on the surface only to the dtype's rounding (as hit points are): inward
+    rays hit the far side (2 r cos theta), outward rays hit nothing (a ray leaving a
+    surface). The rounding of a point is an ulp of its coordinates, so spheres far from
+    the coordinate origin are the hard case."""
     rng = np.random.default_rng(9)
     n = 200
-    c, r = np.array(CENTER), RADIUS
+    c, r = np.array(center), radius
     normal = unit(rng.normal(size=(n, 3)))
     o = c + r * normal
     tangent = unit(np.cross(normal, rng.normal(size=(n, 3))))
     theta = np.deg2rad(rng.uniform(0.0, 85.0, n))
     inward = -np.cos(theta)[:, None] * normal + np.sin(theta)[:, None] * tangent
-    sphere = sphere_tensor(CENTER, RADIUS, dtype)
-    _, _, distance, check = rt.intersect_w_sphere(make_rays(o, inward, dtype), sphere)
-    assert bool(check.all())
-    # Truth for the rounded inputs: the far root (the near one is the start itself, ~eps away).
+    sphere = sphere_tensor(center, radius, dtype)
     ray = make_rays(o, inward, dtype)
-    t1, t2, _ = ref_sphere(to64(ray[:, 0]), to64(ray[:, 1]), to64(sphere[0, :3]), float(sphere[0, 3]))
-    assert np.all(np.abs(t1) < 1e3 * EPS[dtype])
+    _, _, distance, check = rt.intersect_w_sphere(ray, sphere)
+    assert bool(check.all())
+    # Truth for the rounded inputs: the far root (the near one is the start itself, within
+    # the rounding of the start point).
+    o64 = to64(ray[:, 0])
+    t1, t2, _ = ref_sphere(o64, to64(ray[:, 1]), to64(sphere[0, :3]), float(sphere[0, 3]))
+    rounding = EPS[dtype] * (np.abs(o64).max(axis=1) + r) / np.cos(theta)
+    assert np.all(np.abs(t1) <= 4 * rounding)
     assert np.all(np.abs(to64(distance) - t2) <= 16 * EPS[dtype] * 2 * r)
-    assert np.all(np.abs(t2 - 2 * r * np.cos(theta)) <= 1e3 * EPS[dtype] * r / np.cos(theta))
+    assert np.all(np.abs(t2 - 2 * r * np.cos(theta)) <= 16 * rounding)
     _, _, distance, check = rt.intersect_w_sphere(make_rays(o, -inward, dtype), sphere)
     assert not bool(check.any())
     assert bool(torch.isinf(distance).all())
+    hit = core.Sphere(sphere[0, :3], sphere[0, 3]).intersect(core.Rays(ray[:, 0], -ray[:, 1]))
+    assert not bool(hit.mask.any())
+
+
+def test_continuing_from_hit_points_far_from_the_origin(dtype):
+    """Hit points found by core itself on a sphere centred 1000 units out; from them, the
+    ray continuing inward hits the far side, and the mirror-reflected ray (outward) hits
+    nothing."""
+    rng = np.random.default_rng(14)
+    n = 300
+    c, r = np.array([1000.0, 0.0, 0.0]), 1.0
+    o = c + [-5.0, 0.0, 0.0] + np.concatenate([np.zeros((n, 1)), rng.uniform(-0.7, 0.7, (n, 2))], 1)
+    d = unit(c + rng.uniform(-0.3, 0.3, (n, 3)) - o)
+    sphere = sphere_tensor(c, r, dtype)
+    intersecting_ray, intersecting_normal, _, check = rt.intersect_w_sphere(make_rays(o, d, dtype), sphere)
+    assert bool(check.all())
+    _, _, distance, check = rt.intersect_w_sphere(intersecting_ray, sphere)
+    assert bool(check.all())
+    p64, d64 = to64(intersecting_ray[:, 0]), to64(intersecting_ray[:, 1])
+    cos = np.abs(np.einsum("ij,ij->i", (p64 - c) / r, d64))
+    assert np.all(np.abs(to64(distance) - 2 * r * cos) <= 1e3 * EPS[dtype] * 1000 / cos)
+    reflected = rt.reflect(intersecting_ray, intersecting_normal)
+    _, _, distance, check = rt.intersect_w_sphere(reflected, sphere)
+    assert not bool(check.any())
 
 
 def test_start_on_surface_tangentially_away_is_no_hit(dtype):
@@ -422,7 +455,7 @@ def test_sphere_from_odak_rays_matches_intersect_w_sphere():
     expected = nearest_in_front(t1, t2)
     clear = np.abs(h - RADIUS) > 1e-9
     np.testing.assert_array_equal(hit.mask.numpy()[clear], np.isfinite(expected)[clear])
-    np.testing.assert_array_equal(check.numpy(), hit.mask.numpy())
+    assert np.array_equal(check.numpy(), hit.mask.numpy())
     sel = clear & np.isfinite(expected)
     np.testing.assert_allclose(hit.t.numpy()[sel], expected[sel], rtol=1e-12)
 
