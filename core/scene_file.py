@@ -339,7 +339,7 @@ def _camera(reader):
         raise reader.context.error(reader.key("look_at"), f"expected a point other than the camera's position {position}")
     from .camera import PinholeCamera
 
-    return PinholeCamera.look_at(position, look_at, up=up, fov=fov, resolution=tuple(resolution))
+    return PinholeCamera(resolution=tuple(resolution), fov=fov, position=position, look_at=look_at, up=up)
 
 
 def parse_scene(data, filename=None, text=None):

@@ -14,7 +14,7 @@ def array(value, name, shape, dtype=np.float32, finite=True):
     if isinstance(value, torch.Tensor):
         value = value.detach().cpu().numpy()
     try:
-        out = np.ascontiguousarray(value, dtype=dtype)
+        out = np.asarray(value, dtype=dtype, order="C")
     except (TypeError, ValueError) as error:
         raise TypeError(f"{name}: expected a tensor or an array of numbers, got {type(value).__name__} ({error})") from None
     if out.ndim != len(shape) or any(want is not None and want != got for want, got in zip(shape, out.shape)):
@@ -61,9 +61,3 @@ def new_object(name, data, collection=None, scene=None, kind=None):
         obj["odak_kind"] = kind
     return link(obj, collection, scene)
 
-
-def matrix(value, name="matrix"):
-    """A 4x4 float64 array from a tensor, array or mathutils.Matrix."""
-    if hasattr(value, "to_4x4"):
-        value = [list(row) for row in value]
-    return array(value, name, (4, 4), np.float64)
