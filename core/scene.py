@@ -23,6 +23,7 @@ class Element:
     surface: object
     interaction: str
     material: Optional[object] = None
+    color: Optional[tuple] = None  # linear RGB for the Blender render only
 
     def __post_init__(self):
         if self.interaction not in INTERACTIONS:

@@ -298,8 +298,9 @@ def _element(reader, index):
                          offset=reader.get("offset", "vector", default=[0.0, 0.0, 0.0]))
         surface = _mesh_surface(pm.get_triangles().detach())
     mat = _material(reader, interaction)
+    color = reader.get("color", "vector", low=0.0)
     reader.done()
-    element = Element(name, surface, interaction, mat)
+    element = Element(name, surface, interaction, mat, None if color is None else tuple(color))
     element.shape = shape
     return element
 

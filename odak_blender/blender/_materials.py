@@ -111,13 +111,15 @@ def image_emission_material(image, strength=1.0, name="image emission", interpol
 
 def material_for_element(element, name=None):
     """A material for a core `scene.Element`: glass for refract (its index at 587.6 nm),
-    mirror for reflect, dark diffuse for absorb and detect."""
+    mirror for reflect, dark diffuse for absorb and detect; the element's `color`, if any,
+    tints the glass or mirror and colours the diffuse surface."""
     name = name or f"{element.name} material"
+    color = getattr(element, "color", None)
     if element.interaction == "refract":
-        return glass_material(element.material, name=name)
+        return glass_material(element.material, name=name, **({} if color is None else {"color": color}))
     if element.interaction == "reflect":
-        return mirror_material(name=name)
-    return diffuse_material((0.05, 0.05, 0.05), name=name)
+        return mirror_material(name=name, **({} if color is None else {"color": color}))
+    return diffuse_material((0.05, 0.05, 0.05) if color is None else color, name=name)
 
 
 def ior_of(material):

@@ -1,0 +1,110 @@
+"""The command line in a subprocess, as a user runs it."""
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def cli(*args, timeout=600):
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.run([sys.executable, "-m", "odak_blender", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env, cwd=ROOT)
+
+
+def read_png(path):
+    from PIL import Image
+
+    with Image.open(path) as image:
+        return np.asarray(image)
+
+
+def test_render_writes_every_output_with_finite_figures(tmp_path):
+    out = tmp_path / "out"
+    done = cli("render", "--out", str(out), "--samples", "2", "--resolution", "96x72", "--rays", "2000", "--draw-rays", "30")
+    assert done.returncode == 0, done.stderr
+    for name in ("render.png", "detector.png", "scene.blend", "summary.json"):
+        assert (out / name).stat().st_size > 0, name
+    render = read_png(out / "render.png")
+    assert render.shape[:2] == (72, 96)
+    assert render.std() > 0  # the scene is not a blank frame
+    detector = read_png(out / "detector.png")
+    assert detector.shape[:2] == (128, 128) and detector.max() == 255
+    with open(out / "summary.json") as stream:
+        summary = json.load(stream)
+    stats = summary["stats"]
+    assert stats["rays"] == 6000  # three sources, --rays each
+    for key in ("emitted_power", "detected_power", "escaped_power", "max_surface_residual", "power_balance_error"):
+        assert math.isfinite(stats[key]), key
+    assert stats["power_balance_error"] < 1e-5
+    assert stats["max_surface_residual"] < 1e-4
+    assert {s["stage"] for s in summary["stages"]} >= {"load", "trace", "build", "render", "save"}
+    # Each stage printed its time and error figure.
+    assert "max |hit - surface|" in done.stdout and "balance error" in done.stdout
+    # The .blend holds what the scene describes and nothing else.
+    check = subprocess.run([sys.executable, "-c", (
+        "import bpy, sys; bpy.ops.wm.open_mainfile(filepath=sys.argv[1]); "
+        "print(sorted((o.name, o.type) for o in bpy.data.objects))"), str(out / "scene.blend")],
+        capture_output=True, text=True, timeout=300)
+    objects = eval(check.stdout.strip().splitlines()[-1])
+    assert objects == sorted([("ball lens", "MESH"), ("prism", "MESH"), ("mirror", "MESH"), ("table", "MESH"),
+                              ("detector", "MESH"), ("rays", "CURVES"), ("camera", "CAMERA"), ("sun", "LIGHT")])
+
+
+def test_trace_needs_no_blender_and_scenes_lists_the_builtin(tmp_path):
+    done = cli("trace", "--out", str(tmp_path), "--rays", "1000")
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "summary.json").exists() and not (tmp_path / "render.png").exists()
+    listing = cli("scenes")
+    assert listing.returncode == 0 and listing.stdout.startswith("default")
+    helped = cli("render", "--help")
+    for option in ("--out", "--samples", "--resolution", "--draw-rays", "--rays"):
+        assert option in helped.stdout
+
+
+BAD = [
+    ('radius = 1.0', 'radius = 0.0', "element[0].radius"),
+    ('rays = 20000', 'rays = -5', "source[0].rays"),
+    ('glass = "N-BK7"', 'glass = "crown"', "element[0].glass"),
+    ('resolution = [128, 128]', 'resolution = "big"', "detector.resolution"),
+    ('fov = 55.0', 'fov = 200.0', "camera.fov"),
+    ('[camera]', '[camra]', "did you mean [camera]"),
+    ('material = "mirror"', 'material = "silver"', "element[2].material"),
+    ('type = "sun"', 'type = "moon"', "light[0].type"),
+    ('samples = 32', 'samples = 1.5', "render.samples"),
+    ('half_angle = 3.0', 'half_angle = 0', "source[0].half_angle"),
+    ('center = [4.0, 0.0, 0.0]', 'center = [4.0, "zero", 0.0]', "element[0].center"),
+    ('max_bounces = 12', 'max_bounces = 12\nmax_bounce = 3', "did you mean 'max_bounces'"),
+]
+
+
+def test_bad_scene_files_fail_clearly_and_keep_earlier_outputs(tmp_path):
+    from odak_blender import pipeline
+
+    good = open(pipeline.builtin_scenes()["default"]).read()
+    out = tmp_path / "out"
+    assert cli("trace", "--out", str(out), "--rays", "500").returncode == 0
+    before = {name: (out / name).read_bytes() for name in ("summary.json", "detector.png")}
+    for old, new, fragment in BAD:
+        assert old in good, old
+        path = tmp_path / "bad.toml"
+        path.write_text(good.replace(old, new, 1))
+        done = cli("trace", str(path), "--out", str(out))
+        assert done.returncode == 1, (new, done.stdout)
+        assert fragment in done.stderr, done.stderr
+        assert str(path) in done.stderr and "Traceback" not in done.stderr
+    after = {name: (out / name).read_bytes() for name in before}
+    assert after == before
+    assert sorted(os.listdir(out)) == ["detector.png", "summary.json"]  # no temporary files left behind
+
+
+def test_bad_command_line_values_are_refused():
+    done = cli("render", "--resolution", "96by72")
+    assert done.returncode == 2 and "WIDTHxHEIGHT" in done.stderr
+    done = cli("trace", "--rays", "0")
+    assert done.returncode == 2 and "positive integer" in done.stderr
