@@ -8,3 +8,8 @@ from .ray import Hit, Rays
 from .surfaces import Plane, Sphere, Triangles
 
 __all__ = ["kernels", "raytracing", "tools", "Rays", "Hit", "Sphere", "Plane", "Triangles"]
+
+from .mesh import Mesh  # noqa: E402
+from .camera import PinholeCamera  # noqa: E402
+
+__all__ += ["Mesh", "PinholeCamera"]

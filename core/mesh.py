@@ -2,28 +2,34 @@
 
 The search is split in two phases (DESIGN.md):
 
-1. *Which triangle* each ray hits is found without gradients, by the fastest tool
-   at hand: Intel Embree (through the `embreex` package) for tensors on the CPU, or
-   a bounding volume hierarchy traversed in torch (`TorchBVH`, any device, bounded
-   memory) where Embree is missing or the tensors live elsewhere.
-2. The hit is then recomputed in torch for that triangle alone
-   (`core.surfaces.hit_on_triangles`), so gradients reach ray origins, directions and
-   vertex positions at a cost of O(rays).
+1. *Which triangle* each ray hits is found without gradients, by the fastest tool at
+   hand: Intel Embree (the `embreex` package) for tensors on the CPU, or a bounding
+   volume hierarchy searched in torch (`TorchBVH`: any device, memory bounded by
+   chunks) where Embree is missing or the tensors live elsewhere. `backend='auto'`
+   picks; 'embree' or 'torch' force one.
+2. The hit is then recomputed in torch for that face alone (`_surface_hits`: the
+   distance to its plane, the point, the unit normal, the side), so gradients reach ray
+   origins, directions and vertex positions at a cost of O(rays). It gives what
+   `core.surfaces.hit_on_triangles` gives for the same choice, with fewer operations.
 
-Both searches give the kernel's answer (`core.kernels.triangle_intersect`, watertight,
-back faces count, a hit must lie a few units in the last place in front of the start)
-and so agree with `intersect_w_triangle` ray by ray, except where two triangles are hit
-at the same distance (a ray through a shared edge), where either may be reported.
+The answer is the one of the watertight kernel `core.kernels.triangle_intersect` (edges
+and vertices count, back faces count, a hit must lie a few units in the last place in
+front of the start): the torch search uses it for every test, and so agrees with
+`intersect_w_triangle` ray by ray, ties at shared edges aside (the lowest index wins).
 
-Embree works in float32. Its answer is a candidate: the second phase checks it with the
-kernel in the caller's dtype. Where the kernel rejects the candidate (the ray starts on
-that triangle, or float32 and the caller's precision judge an edge differently), the
-ray is asked again a little further on (a ray leaving a surface), and what is still in
-dispute is settled by the torch search, exactly. A ray that Embree finds to miss
-everything is taken as a miss; in float64 that can differ from the torch search only
-for rays grazing a silhouette within float32 rounding of it.
+Embree works in float32 and is watertight along shared edges but not at shared
+vertices (a ray through a vertex can slip between the triangles around it). Each
+query ray is therefore moved sideways by 8 float32 units in the last place of its
+coordinates (`JITTER`), and Embree's triangle is a candidate that the second phase
+confirms for the original ray, in the caller's dtype: rays clearly inside it are
+accepted as they are; the others go to the kernel. Where the kernel rejects the
+candidate, a ray that starts on it (it leaves that surface) is asked again a little
+further on; a ray that misses it by a hair (the move, or float32 against float64,
+carried it across an edge) is settled among the faces sharing a vertex with it, or by
+the exact torch search. What Embree finds to miss everything is a miss: this differs
+from the torch search only for rays within those few units in the last place of a
+mesh's outline (boundary edges, grazing silhouettes).
 """
-import math
 import os
 import weakref
 from concurrent.futures import ThreadPoolExecutor
@@ -32,7 +38,7 @@ import torch
 
 from . import _checks, kernels
 from .ray import Hit, Rays
-from .surfaces import hit_on_triangles
+from .tools import rotate_points
 
 try:  # Embree is optional: without it (or off the CPU) the torch search is used.
     from embreex import mesh_construction as _embree_mesh
@@ -94,10 +100,10 @@ class Mesh:
     """
 
     def __init__(self, vertices, faces=None, backend="auto"):
+        self.soup = None
         if faces is None:
-            soup = _triangle_soup(vertices, "vertices")
-            self.vertices = soup.reshape(-1, 3)
-            self.faces = torch.arange(self.vertices.shape[0], device=soup.device).reshape(-1, 3)
+            self.soup = _triangle_soup(vertices, "vertices")
+            self.faces = torch.arange(3 * self.soup.shape[0], device=self.soup.device).reshape(-1, 3)
         else:
             self.vertices = _checks.points(vertices, "vertices")
             faces = torch.as_tensor(faces, device=self.vertices.device)
@@ -121,6 +127,16 @@ class Mesh:
         return self.faces.shape[0]
 
     @property
+    def vertices(self):
+        """Vertex positions `[V, 3]` (for a soup, its corners in order: a fresh view each time)."""
+        return self._vertices if self.soup is None else self.soup.reshape(-1, 3)
+
+    @vertices.setter
+    def vertices(self, value):
+        self.soup = None
+        self._vertices = value
+
+    @property
     def dtype(self):
         return self.vertices.dtype
 
@@ -136,7 +152,9 @@ class Mesh:
     # Acceleration structures, keyed on the identity and version of the tensors they
     # were built from (an in-place change bumps the version).
     def _key(self):
-        return (id(self.vertices), self.vertices._version, id(self.faces), self.faces._version)
+        if self.soup is not None:  # the faces of a soup are implied
+            return (id(self.soup), self.soup._version)
+        return (id(self._vertices), self._vertices._version, id(self.faces), self.faces._version)
 
     def _cached(self, kind, build):
         key = self._key()
@@ -155,13 +173,47 @@ class Mesh:
         dtype = dtype or self.dtype
         return self._cached(("bvh", dtype), lambda: TorchBVH(self.triangles.detach().to(dtype)))
 
+    def welded_faces(self):
+        """Faces `[F, 3]` over the distinct vertex positions (equal coordinates share an index)."""
+        def build():
+            _, inverse = torch.unique(self.vertices.detach(), dim=0, return_inverse=True)
+            return inverse[self.faces]
+        return self._cached("welded", build)
+
+    def rings(self):
+        """For each welded vertex the faces around it: `(offsets [V' + 1], faces [3F])`."""
+        def build():
+            welded = self.welded_faces().reshape(-1)
+            order = welded.argsort(stable=True)
+            counts = torch.bincount(welded, minlength=int(welded.max()) + 1 if welded.numel() else 0)
+            offsets = torch.cat((counts.new_zeros(1), torch.cumsum(counts, 0)))
+            return offsets, order // 3
+        return self._cached("rings", build)
+
+    def face_table(self, dtype=None):
+        """The per-face table of `face_table` `[F, 15]` (no gradients; built on first use)."""
+        dtype = dtype or self.dtype
+
+        def build():
+            v = self.vertices.detach().to(dtype)
+            return face_table(v[self.faces[:, 0]], v[self.faces[:, 1]], v[self.faces[:, 2]]).contiguous()
+        return self._cached(("faces", dtype), build)
+
+    def bounding_spheres(self, dtype=None):
+        """Per face a centre `[F, 3]` and a radius `[F]` (widened by rounding) enclosing it."""
+        dtype = dtype or self.dtype
+        def build():
+            tri = self.triangles.detach().to(dtype)
+            centre = tri.mean(1)
+            radius = (tri - centre[:, None]).norm(dim=-1).amax(-1)
+            radius = radius * (1 + 64 * torch.finfo(dtype).eps) + 64 * torch.finfo(dtype).eps * centre.abs().amax(-1)
+            return centre, radius  # NaN for non-finite faces: never near a ray
+        return self._cached(("spheres", dtype), build)
+
     def search(self, rays: Rays, backend=None):
         """Index of the nearest triangle hit by each ray (-1: none), without gradients."""
-        backend = _backend(self.backend if backend is None else backend, self.device)
         with torch.no_grad():
-            if backend == "torch":
-                return self.bvh(torch.promote_types(rays.dtype, self.dtype)).search(rays.origin, rays.direction)
-            return _embree_search(self, rays.origin, rays.direction)
+            return self.intersect(Rays(rays.origin.detach(), rays.direction.detach()), backend).index
 
     def intersect(self, rays: Rays, backend=None) -> Hit:
         """The nearest hit of each ray (`Hit`, differentiable), see the class notes."""
@@ -172,19 +224,24 @@ class Mesh:
         dtype = torch.promote_types(rays.dtype, self.dtype)
         if rays.dtype != dtype:
             rays = Rays(rays.origin.to(dtype), rays.direction.to(dtype))
-        triangles = self.triangles.to(dtype)
+        vertices = self.vertices.to(dtype)
         backend = _backend(self.backend if backend is None else backend, self.device)
+        origin, direction = rays.origin.detach(), rays.direction.detach()
         with torch.no_grad():
             if backend == "torch":
-                return _hits(rays, triangles, self.bvh(dtype).search(rays.origin, rays.direction))
-            index, embree_t = _embree_candidates(self, rays.origin.detach(), rays.direction.detach())
-        hit = _hits(rays, triangles, index)
+                index = self.bvh(dtype).search(origin, direction)
+            else:
+                index, embree_t = self.embree().query(origin, direction)
+                index = index.to(self.device)
+        hit = _surface_hits(rays, self, vertices, index, checked=backend == "torch")
+        if backend == "torch":
+            return hit
         disputed = (index >= 0) & ~hit.mask
         if bool(disputed.any()):
             rows = disputed.nonzero().squeeze(1)
             with torch.no_grad():
-                settled = _settle(self, rays.origin[rows].detach(), rays.direction[rows].detach(), embree_t[rows.cpu()], index[rows])
-            again = _hits(rays.select(rows), triangles, settled)
+                settled = _settle(self, origin[rows], direction[rows], embree_t[rows.cpu()], index[rows])
+            again = _surface_hits(rays.select(rows), self, vertices, settled, checked=True)
             hit = Hit(*(getattr(hit, name).index_put((rows,), getattr(again, name))
                         for name in ("t", "point", "normal", "mask", "front", "index")))
         return hit
@@ -229,13 +286,12 @@ def _pool():
     return _POOL
 
 
-# The second look that catches rays Embree lets through at a vertex: the ray is moved
-# sideways by JITTER times its hit point's coordinates (2**5 float32 units in the last
-# place) and asked whether anything is hit before its first hit, less
-# OCCLUSION_MARGIN jitters or OCCLUSION_RELATIVE of the distance.
-JITTER = 2.0 ** -18
-OCCLUSION_MARGIN = 64.0
-OCCLUSION_RELATIVE = 2.0 ** -12
+# Embree's query ray is moved sideways by JITTER times the larger of its start point's
+# and the mesh's coordinates (8 float32 units in the last place), see EmbreeIndex.
+JITTER = 2.0 ** -20
+# Two fixed sideways directions; each ray takes the one it is less aligned with.
+_SIDE_A = (0.48507125, 0.72760688, 0.48507125)
+_SIDE_B = (-0.6, 0.0, 0.8)
 
 
 class EmbreeIndex:
@@ -245,13 +301,13 @@ class EmbreeIndex:
     Degenerate and non-finite triangles are never hit. Building copies the geometry and
     commits the scene (Embree builds its hierarchy at the commit).
 
-    Embree's robust mode is watertight along shared edges but not quite at shared
-    vertices: a ray through a vertex can miss every triangle around it (about one
-    vertex in a hundred on an icosphere, for rays aimed at them). `query(verify=True)`
-    therefore looks a second time, with each ray moved sideways by a few dozen float32
-    units in the last place, and asks Embree whether that ray is stopped before the
-    first one's hit (an occlusion query); rays where it is are flagged for the exact
-    search.
+    Embree's robust mode is watertight along shared edges but not at shared vertices:
+    a ray through a vertex can miss every triangle around it (about one vertex in a
+    hundred of an icosphere, for rays aimed at them, within a couple of float32 units
+    in the last place). `query` therefore moves each ray sideways by `JITTER` of its
+    coordinates' magnitude before asking Embree (so no ray is exactly aimed at a vertex),
+    and the caller checks the answer for the original ray with the kernel: a ray that
+    the move carried across an edge is settled among the triangles around that edge.
     """
 
     def __init__(self, vertices, faces=None):
@@ -260,182 +316,253 @@ class EmbreeIndex:
         import numpy as np
 
         self.scene = _embree_scene.EmbreeScene(robust=True)
+        v = vertices.detach().to("cpu", torch.float32)
+        finite = v[torch.isfinite(v).all(-1)]
+        self.scale = float(finite.abs().max()) if finite.numel() else 0.0
         if faces is None:
-            soup = vertices.detach().to("cpu", torch.float32).reshape(-1, 3, 3).contiguous().numpy()
+            soup = v.reshape(-1, 3, 3).contiguous().numpy()
             self.count = soup.shape[0]
             self._geometry = _embree_mesh.TriangleMesh(self.scene, soup)
         else:
-            v = vertices.detach().to("cpu", torch.float32).contiguous().numpy()
             f = faces.detach().to("cpu", torch.int32).contiguous().numpy()
             self.count = f.shape[0]
-            self._geometry = _embree_mesh.TriangleMesh(self.scene, v, f)
+            self._geometry = _embree_mesh.TriangleMesh(self.scene, v.contiguous().numpy(), f)
         one = np.zeros((1, 3), np.float32)
         self.scene.run(one, one + np.float32([0, 0, 1]), output=1)
 
-    def query(self, origin, direction, verify=True, threads=None):
-        """Nearest hit per ray in float32, the rays split over threads.
+    def query(self, origin, direction, jitter=True, threads=None):
+        """Nearest hit per ray (float32), the rays split over threads.
 
-        origin, direction: tensors or arrays `[m, 3]`. Returns CPU tensors
-        `(primitive [m] int64, -1 for a miss; t [m] float32, inf for a miss; doubt [m] bool)`,
-        `doubt` marking rays that the second look (see the class notes) finds stopped
-        earlier; all False without `verify`.
+        origin, direction `[m, 3]` tensors. With `jitter`, each ray is first moved
+        sideways (see the class notes). Returns CPU tensors `(primitive [m] int64, -1 for
+        a miss; t [m] float32, inf for a miss)`.
         """
         import numpy as np
 
-        o = _as_float32_array(origin)
-        d = _as_float32_array(direction)
+        o = origin.detach().to("cpu", torch.float32)
+        d = direction.detach().to("cpu", torch.float32).contiguous()
+        if jitter and o.shape[0]:
+            a = torch.tensor(_SIDE_A, dtype=torch.float32)
+            side = torch.where(((d @ a).abs() < 0.75)[:, None], a, torch.tensor(_SIDE_B, dtype=torch.float32))
+            shift = JITTER * torch.clamp(o.abs().amax(-1), min=self.scale)
+            o = torch.addcmul(o, shift[:, None], side)
+        o = o.contiguous().numpy()
+        d = d.numpy()
         m = o.shape[0]
-        prim = np.empty(m, np.int64)
+        prim = np.empty(m, np.int32)
         t = np.empty(m, np.float32)
-        doubt = np.zeros(m, bool)
-        if m == 0:
-            return torch.from_numpy(prim), torch.from_numpy(t), torch.from_numpy(doubt)
-        threads = threads or (os.cpu_count() or 1)
-        parts = max(1, min(threads, m // 4096))
-        bounds = [round(i * m / parts) for i in range(parts + 1)]
+        if m:
+            threads = threads or (os.cpu_count() or 1)
+            parts = max(1, min(threads, m // 16384))
+            bounds = [round(i * m / parts) for i in range(parts + 1)]
 
-        def work(i):
-            lo, hi = bounds[i], bounds[i + 1]
-            oo, dd = o[lo:hi], d[lo:hi]
-            out = self.scene.run(oo, dd, query="INTERSECT", output=1)
-            hit = out["geomID"] >= 0
-            prim[lo:hi] = np.where(hit, out["primID"], -1)
-            tt = np.where(hit, out["tfar"], np.float32(np.inf))
-            t[lo:hi] = tt
-            if verify:
-                # Sideways: along d x e_k, e_k the axis d is least aligned with.
-                k = np.abs(dd).argmin(1)
-                side = np.zeros_like(dd)
-                rows = np.arange(dd.shape[0])
-                side[rows, (k + 2) % 3] = dd[rows, (k + 1) % 3]
-                side[rows, (k + 1) % 3] = -dd[rows, (k + 2) % 3]
-                side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), np.float32(1e-30))
-                where = np.abs(oo + np.where(hit, tt, 0)[:, None] * dd).max(1) + np.abs(oo).max(1)
-                shift = np.float32(JITTER) * where
-                limit = np.where(hit, tt - np.maximum(np.float32(OCCLUSION_RELATIVE) * tt, np.float32(OCCLUSION_MARGIN) * shift),
-                                 np.float32(3e38))
-                ask = limit > 0
-                moved = np.ascontiguousarray(oo[ask] + shift[ask, None] * side[ask])
-                if moved.shape[0]:
-                    stopped = self.scene.run(moved, np.ascontiguousarray(dd[ask]), dists=np.ascontiguousarray(limit[ask], np.float32),
-                                             query="OCCLUDED")
-                    doubt[lo:hi][ask] = stopped >= 0
+            def work(i):
+                lo, hi = bounds[i], bounds[i + 1]
+                out = self.scene.run(o[lo:hi], d[lo:hi], query="INTERSECT", output=1)
+                prim[lo:hi] = out["primID"]  # -1 for a miss
+                t[lo:hi] = out["tfar"]
 
-        if parts == 1:
-            work(0)
-        else:
-            list(_pool().map(work, range(parts)))
-        return torch.from_numpy(prim), torch.from_numpy(t), torch.from_numpy(doubt)
+            if parts == 1:
+                work(0)
+            else:
+                list(_pool().map(work, range(parts)))
+        prim = torch.from_numpy(prim).long()
+        t = torch.from_numpy(t)
+        return prim, torch.where(prim >= 0, t, torch.full_like(t, float("inf")))
 
 
-def _as_float32_array(value):
-    import numpy as np
-
-    if isinstance(value, torch.Tensor):
-        return value.detach().to("cpu", torch.float32).contiguous().numpy()
-    return np.ascontiguousarray(value, dtype=np.float32)
-
-
-def _judge(origin, direction, triangles, index):
+def _judge(origin, direction, vertices, faces, index):
     """The kernel on each ray's candidate (-1: none): `(hit, near)`, where `near` marks
     candidates the ray passes inside of but too close to its start (or behind it) to
     count, i.e. the surface the ray leaves."""
-    chosen = triangles[index.clamp(min=0)]
+    chosen = vertices[faces[index.clamp(min=0)]]
     _, bary, hit = kernels.triangle_intersect(origin, direction, chosen[:, 0], chosen[:, 1], chosen[:, 2])
     valid = index >= 0
     inside = (bary >= 0).all(-1) & valid
     return hit & valid, inside & ~hit
 
 
-def _embree_candidates(mesh, origin, direction):
-    """Embree's choice per ray (on the rays' device), its float32 distance (CPU); rays the
-    second look doubts are settled by the exact search here."""
-    index, t, doubt = mesh.embree().query(origin, direction)
-    index = index.to(origin.device)
-    if bool(doubt.any()):
-        rows = doubt.nonzero().squeeze(1).to(origin.device)
-        index[rows] = _exact_search(mesh, origin[rows], direction[rows])
-        t[doubt] = 0.0
-    return index, t
-
-
 def _settle(mesh, origin, direction, embree_t, index):
-    """The kernel's nearest triangle for rays whose Embree candidate the kernel rejects.
+    """The kernel's nearest triangle for rays whose Embree candidate it rejects.
 
-    A candidate the ray passes inside of but too near its start is the surface the ray
-    leaves: Embree is asked again from a little further on (RETRIES times, the step
-    growing). A candidate the ray misses by a hair (float32 and the caller's precision
-    judge an edge differently) is settled by the exact torch search, as are rays still
-    stuck after the retries. A retried ray that Embree finds to miss everything is a
-    miss."""
-    triangles = mesh.triangles.detach().to(origin.dtype)
+    A candidate that the ray passes inside of but too near its start is the surface the
+    ray leaves: Embree is asked again from a little further on (RETRIES times, the
+    step growing; a ray then found to miss everything is a miss). A candidate that the
+    ray misses by a hair (the sideways move, or float32 against the caller's precision,
+    carried it across an edge) is settled among the triangles sharing a vertex with it,
+    and failing that by the exact search, as are rays still stuck after the retries."""
+    vertices, faces = mesh.vertices.detach().to(origin.dtype), mesh.faces
     device = origin.device
     result = torch.full((origin.shape[0],), -1, dtype=torch.long, device=device)
-    _, near = _judge(origin, direction, triangles, index)
-    exact = [(~near).nonzero().squeeze(1)]
+    _, near = _judge(origin, direction, vertices, faces, index)
+    lateral = [(~near).nonzero().squeeze(1)]
+    lateral_index = [index[lateral[0]]]
+    exact = []
     rows = near.nonzero().squeeze(1)
     t = embree_t.to(torch.float64)[near.cpu()]
-    scale = origin[rows].detach().abs().amax(-1).to("cpu", torch.float64)
+    scale = origin[rows].abs().amax(-1).to("cpu", torch.float64)
     ulps = RETRY_ULPS
     for attempt in range(RETRIES):
         if rows.numel() == 0:
             break
         step = t + ulps * torch.finfo(torch.float32).eps * (scale + t.abs())
         moved = origin[rows] + step.to(device, origin.dtype).unsqueeze(-1) * direction[rows]
-        candidate, t_new, doubt = mesh.embree().query(moved, direction[rows])
+        candidate, t_new = mesh.embree().query(moved, direction[rows])
         candidate = candidate.to(device)
-        hit, near = _judge(origin[rows], direction[rows], triangles, candidate)
-        doubt = doubt.to(device)
-        hit, near = hit & ~doubt, near & ~doubt
+        hit, near = _judge(origin[rows], direction[rows], vertices, faces, candidate)
         result[rows[hit]] = candidate[hit]
-        lateral = ~hit & ~near & ((candidate >= 0) | doubt)
-        exact.append(rows[lateral])
+        side = ~hit & ~near & (candidate >= 0)
+        lateral.append(rows[side])
+        lateral_index.append(candidate[side])
         if attempt == RETRIES - 1:
             exact.append(rows[near])
         keep = near.cpu()
         t, scale, rows = (step + t_new.to(torch.float64))[keep], scale[keep], rows[near]
         ulps *= 16.0
-    exact = torch.cat(exact)
+    lateral, lateral_index = torch.cat(lateral), torch.cat(lateral_index)
+    if lateral.numel():
+        found = _ring_search(mesh, origin[lateral], direction[lateral], vertices, lateral_index)
+        result[lateral] = found
+        exact.append(lateral[found < 0])
+    exact = torch.cat(exact) if exact else lateral[:0]
     if exact.numel():
         result[exact] = _exact_search(mesh, origin[exact], direction[exact])
     return result
 
 
+def _ring_search(mesh, origin, direction, vertices, index):
+    """The kernel's nearest hit among the triangles sharing a vertex (by position) with
+    each ray's candidate `index`; -1 where none is hit."""
+    offsets, faces_of = mesh.rings()
+    corners = mesh.welded_faces()[index]  # [k, 3]
+    start, count = offsets[corners], offsets[corners + 1] - offsets[corners]
+    width = int(count.max()) if count.numel() else 0
+    if width == 0:
+        return torch.full_like(index, -1)
+    slot = start[..., None] + torch.arange(width, device=index.device)  # [k, 3, width]
+    valid = torch.arange(width, device=index.device) < count[..., None]
+    ring = torch.where(valid, faces_of[slot.clamp(max=faces_of.numel() - 1)], torch.full_like(slot, -1)).reshape(index.shape[0], -1)
+    chosen = vertices[mesh.faces[ring.clamp(min=0)]]
+    t, _, hit = kernels.triangle_intersect(origin[:, None], direction[:, None], chosen[:, :, 0], chosen[:, :, 1], chosen[:, :, 2])
+    t = torch.where(hit & (ring >= 0), t, torch.full_like(t, float("inf")))
+    best_t = torch.full((index.shape[0],), float("inf"), dtype=t.dtype, device=t.device)
+    best_i = torch.full_like(index, torch.iinfo(torch.long).max)
+    rows = torch.arange(index.shape[0], device=index.device)[:, None].expand_as(ring)
+    _update_best(best_t, best_i, rows.reshape(-1), t.reshape(-1), ring.reshape(-1))
+    return torch.where(torch.isfinite(best_t), best_i, torch.full_like(best_i, -1))
+
+
 def _exact_search(mesh, origin, direction):
-    """The kernel's nearest triangle by brute force for a few rays, else by the BVH."""
-    if origin.shape[0] * len(mesh) <= (1 << 22) or len(mesh) <= 64:
-        return brute_force_search(origin, direction, mesh.triangles.detach().to(origin.dtype))
+    """The kernel's nearest triangle: for a few rays by testing every triangle whose
+    bounding sphere the ray's line passes through, else with the BVH."""
+    if origin.shape[0] * len(mesh) <= (1 << 24) or len(mesh) <= 64:
+        centre, radius = mesh.bounding_spheres(origin.dtype)
+        return sphere_filtered_search(origin, direction, mesh.triangles.detach().to(origin.dtype), centre, radius)
     return mesh.bvh(origin.dtype).search(origin, direction)
 
 
-def _embree_search(mesh, origin, direction):
-    """Embree candidates, checked by the kernel and settled where it disagrees."""
-    dtype = torch.promote_types(origin.dtype, mesh.dtype)
-    origin, direction = origin.to(dtype), direction.to(dtype)
-    index, t = _embree_candidates(mesh, origin, direction)
-    triangles = mesh.triangles.detach().to(dtype)
-    hit, _ = _judge(origin, direction, triangles, index)
-    disputed = (index >= 0) & ~hit
-    if bool(disputed.any()):
-        rows = disputed.nonzero().squeeze(1)
-        index[rows] = _settle(mesh, origin[rows], direction[rows], t[rows.cpu()], index[rows])
-    return index
+def sphere_filtered_search(origin, direction, triangles, centre, radius, tile=1 << 22):
+    """The kernel's nearest triangle per ray (-1: none), testing only the triangles whose
+    (widened) bounding sphere `centre [T, 3], radius [T]` the ray's line meets, in tiles
+    of at most `tile` ray-sphere pairs."""
+    m, count = origin.shape[0], triangles.shape[0]
+    best_t = torch.full((m,), float("inf"), dtype=origin.dtype, device=origin.device)
+    best_i = torch.full((m,), torch.iinfo(torch.long).max, dtype=torch.long, device=origin.device)
+    unit = kernels.normalize(direction)
+    per = max(1, tile // max(1, count))
+    for r0 in range(0, m, per):
+        o, d = origin[r0:r0 + per], unit[r0:r0 + per]
+        rel = centre[None] - o[:, None]  # [k, T, 3]
+        along = kernels.dot(rel, d[:, None])
+        gap = kernels.dot(rel, rel) - along * along
+        near = (gap <= (radius * radius)[None]) & (along >= -radius[None])
+        ray, tri = near.nonzero(as_tuple=True)
+        if ray.numel():
+            part = triangles[tri]
+            t, _, _ = kernels.triangle_intersect(origin[r0 + ray], direction[r0 + ray], part[:, 0], part[:, 1], part[:, 2])
+            _update_best(best_t, best_i, r0 + ray, t, tri)
+    return torch.where(torch.isfinite(best_t), best_i, torch.full_like(best_i, -1))
 
 
-def _hits(rays, triangles, index):
-    """`hit_on_triangles` for the rays with a candidate only; misses filled in."""
-    rows = (index >= 0).nonzero().squeeze(1)
-    if rows.numel() == index.numel():
-        return hit_on_triangles(rays, triangles, index)
+# Barycentric and distance margins (relative) inside which a candidate is checked with
+# the watertight kernel instead of being accepted on the fast formula.
+CHECK_MARGIN = 2.0 ** -10
+
+
+def face_table(v0, v1, v2):
+    """Per face what the second phase needs, `[..., 15]`: the first vertex, the normal
+    `n = (v1 - v0) x (v2 - v0)`, the two dual vectors `(e2 x n) / n.n` and
+    `(n x e1) / n.n` whose dot products with `p - v0` are the barycentric weights of v1
+    and v2 for a point p in the plane, and the unit normal (zero for degenerate faces)."""
+    e1, e2 = v1 - v0, v2 - v0
+    n = torch.linalg.cross(e1, e2)
+    nn = torch.linalg.vecdot(n, n).unsqueeze(-1)
+    inv = kernels.safe_divide(torch.ones_like(nn), nn)
+    a1 = torch.linalg.cross(e2, n) * inv
+    a2 = torch.linalg.cross(n, e1) * inv
+    return torch.cat((v0, n, a1, a2, kernels.normalize(n)), -1)
+
+
+def _surface_hits(rays, mesh, vertices, index, checked):
+    """Differentiable hit record of each ray with its chosen face (`index`, -1: miss).
+
+    The second phase: for the chosen face alone the distance to its plane, the point,
+    the unit normal (right-hand rule) and the side are recomputed in torch, so gradients
+    reach ray origins, directions and vertices at O(rays). Where the candidate comes
+    from Embree (`checked` False) the hit must be confirmed: rays clearly inside the
+    triangle and clearly in front (by CHECK_MARGIN) are, the others are judged by the
+    watertight kernel (`core.kernels.triangle_intersect`), and `mask` is false where it
+    rejects them. Values agree with `core.surfaces.hit_on_triangles` to rounding;
+    misses put no NaN into gradients. The per-face table comes from the mesh's cache
+    unless the vertices require grad.
+    """
     m = len(rays)
-    sub = hit_on_triangles(rays.select(rows), triangles, index[rows])
-    o = rays.origin
-    return Hit(torch.full((m,), float("inf"), dtype=o.dtype, device=o.device).index_put((rows,), sub.t),
-               o.index_put((rows,), sub.point),
-               torch.zeros_like(o).index_put((rows,), sub.normal),
-               torch.zeros(m, dtype=torch.bool, device=o.device).index_put((rows,), sub.mask),
-               torch.zeros(m, dtype=torch.bool, device=o.device).index_put((rows,), sub.front),
-               torch.full((m,), -1, dtype=torch.long, device=o.device).index_put((rows,), sub.index))
+    rows = (index >= 0).nonzero().squeeze(1)
+    every = rows.numel() == m
+    o = rays.origin if every else rays.origin.index_select(0, rows)
+    d = rays.direction if every else rays.direction.index_select(0, rows)
+    chosen = index if every else index.index_select(0, rows)
+    if vertices.requires_grad and torch.is_grad_enabled():
+        corners = mesh.faces.index_select(0, chosen)
+        table = face_table(*(vertices.index_select(0, corners[:, k]) for k in range(3)))
+    else:
+        table = mesh.face_table(vertices.dtype).index_select(0, chosen)
+    v0, n, a1, a2, normal = table[:, 0:3], table[:, 3:6], table[:, 6:9], table[:, 9:12], table[:, 12:15]
+    den = torch.linalg.vecdot(n, d)
+    t = kernels.safe_divide(torch.linalg.vecdot(n, v0 - o), den)
+    point = torch.addcmul(o, t.unsqueeze(-1), d)
+    front = den < 0
+    if checked:
+        mask = torch.ones_like(front)
+    else:
+        with torch.no_grad():
+            w = point - v0
+            u = torch.linalg.vecdot(w, a1)
+            v = torch.linalg.vecdot(w, a2)
+            clear = ((u >= CHECK_MARGIN) & (v >= CHECK_MARGIN) & (1 - u - v >= CHECK_MARGIN)
+                     & (t > CHECK_MARGIN * (o.abs().amax(-1) + t.abs())))
+            mask = clear
+            unsure = (~clear).nonzero().squeeze(1)
+            if unsure.numel():
+                tri = vertices.detach()[mesh.faces[chosen[unsure]]]
+                _, _, ok = kernels.triangle_intersect(o[unsure], d[unsure], tri[:, 0], tri[:, 1], tri[:, 2])
+                mask = clear.index_put((unsure,), ok)
+        if not bool(mask.all()):
+            t = torch.where(mask, t, torch.full_like(t, float("inf")))
+            point = torch.where(mask.unsqueeze(-1), point, o)
+            normal = torch.where(mask.unsqueeze(-1), normal, torch.zeros_like(normal))
+            front = front & mask
+            chosen = torch.where(mask, chosen, torch.full_like(chosen, -1))
+    if every:
+        return Hit(t, point, normal, mask, front, chosen)
+    origin = rays.origin
+    full = lambda shape, value, dtype: torch.full(shape, value, dtype=dtype, device=origin.device)
+    return Hit(full((m,), float("inf"), origin.dtype).index_put_((rows,), t),
+               origin.index_put((rows,), point),
+               full((m, 3), 0.0, origin.dtype).index_put_((rows,), normal),
+               full((m,), False, torch.bool).index_put_((rows,), mask),
+               full((m,), False, torch.bool).index_put_((rows,), front),
+               full((m,), -1, torch.long).index_put_((rows,), chosen))
 
 
 # ----------------------------------------------------------------- torch search
@@ -563,13 +690,16 @@ class TorchBVH:
 
     def _search_chunk(self, origin, direction, max_pairs, per_round):
         R = origin.shape[0]
-        tiny = torch.finfo(self.dtype).tiny
-        inverse = 1.0 / torch.where(direction == 0, torch.full_like(direction, tiny), direction)
+        # Components below 2**-60 (zero included) count as 2**-60, keeping their sign: the
+        # slab distances stay finite (no inf - inf), and the tilt is far below the boxes' widening.
+        floor = 2.0 ** -60
+        inverse = 1.0 / torch.where(direction.abs() < floor, torch.where(direction < 0, -floor, floor), direction)
         best_t = torch.full((R,), float("inf"), dtype=self.dtype, device=self.device)
         best_i = torch.full((R,), torch.iinfo(torch.long).max, dtype=torch.long, device=self.device)
         ray = torch.arange(R, device=self.device)
         node = torch.zeros(R, dtype=torch.long, device=self.device)
-        keep, near = self._enter(self.boxes[0][node], origin, inverse)
+        over = origin * inverse
+        keep, near = self._enter(self.boxes[0][node], over, inverse)
         stack = [(0, ray[keep], node[keep], near[keep])]
         last = len(self.levels) - 1
         while stack:
@@ -591,7 +721,7 @@ class TorchBVH:
                 continue
             child = node[:, None] * fan + torch.arange(fan, device=self.device)
             boxes = self.boxes[self.levels[index + 1]].view(-1, fan, 6).index_select(0, node)
-            keep, near = self._enter(boxes, origin.index_select(0, ray)[:, None], inverse.index_select(0, ray)[:, None])
+            keep, near = self._enter(boxes, over.index_select(0, ray)[:, None], inverse.index_select(0, ray)[:, None])
             keep &= near <= best_t.index_select(0, ray)[:, None]
             flat = keep.view(-1).nonzero().squeeze(1)
             ray, child, near = ray.index_select(0, flat // fan), child.view(-1).index_select(0, flat), near.view(-1).index_select(0, flat)
@@ -642,12 +772,14 @@ class TorchBVH:
             _update_best(best_t, best_i, r[:, None].expand_as(ids).reshape(-1), t.reshape(-1), ids.reshape(-1))
 
     @staticmethod
-    def _enter(box, origin, inverse):
-        """Slab test: `(enters, entry distance)` of each ray and box (widened; NaN = empty)."""
-        t0 = (box[..., :3] - origin) * inverse
-        t1 = (box[..., 3:] - origin) * inverse
-        near = torch.minimum(t0, t1).amax(-1)
-        far = torch.maximum(t0, t1).amin(-1)
+    def _enter(box, origin_over, inverse):
+        """Slab test: `(enters, entry distance)` of each ray and box (widened; NaN = empty).
+
+        `origin_over` is origin * inverse direction, so each slab distance is one fused
+        `box * inverse - origin_over` (boxes are widened well beyond its rounding)."""
+        t = torch.addcmul(-origin_over.unsqueeze(-2), box.unflatten(-1, (2, 3)), inverse.unsqueeze(-2))
+        near = torch.minimum(t[..., 0, :], t[..., 1, :]).amax(-1)
+        far = torch.maximum(t[..., 0, :], t[..., 1, :]).amin(-1)
         far = far * (1.0 + 4.0 * torch.finfo(far.dtype).eps)
         return (near <= far) & (far >= 0), near
 
@@ -662,26 +794,26 @@ def search_triangles(origin, direction, triangles, backend="auto"):
 
 # ------------------------------------------------------- Odak-style adapters
 
-_MESHES = {}
+# Acceleration structures of triangle tensors passed to intersect_w_mesh, by the
+# tensor's identity; an entry goes when its tensor is freed (the cache holds no
+# reference to the tensor itself), and is rebuilt when the tensor changes in place.
+_STRUCTURES = {}
 
 
 def _mesh_for(triangles, backend):
-    """A Mesh over a triangle tensor, cached by the tensor's identity and version so
-    that repeated calls with the same tensor reuse its acceleration structures."""
+    """A Mesh over a triangle tensor that reuses the structures built for that tensor."""
     triangles = _triangle_soup(triangles)
-    key = id(triangles)
-    entry = _MESHES.get(key)
-    if entry is not None and entry[0]() is triangles:
-        mesh = entry[1]
-        mesh.backend = backend
-        return mesh
     mesh = Mesh(triangles, None, backend)
-    for stale in [k for k, (ref, _) in _MESHES.items() if ref() is None]:
-        del _MESHES[stale]
-    try:
-        _MESHES[key] = (weakref.ref(triangles), mesh)
-    except TypeError:  # pragma: no cover
-        pass
+    key = id(triangles)
+    entry = _STRUCTURES.get(key)
+    if entry is not None and entry[0]() is triangles:
+        mesh._accel = entry[1]
+    else:
+        try:
+            ref = weakref.ref(triangles, lambda _, key=key: _STRUCTURES.pop(key, None))
+        except TypeError:  # pragma: no cover
+            return mesh
+        _STRUCTURES[key] = (ref, mesh._accel)
     return mesh
 
 
@@ -699,7 +831,10 @@ def intersect_w_mesh(ray, triangles, backend="auto"):
     """
     ray = _checks.rays(ray)
     mesh = triangles if isinstance(triangles, Mesh) else _mesh_for(triangles, backend)
-    hit = mesh.intersect(Rays.from_odak(ray), None if isinstance(triangles, Mesh) and backend == "auto" else backend)
+    # Directions are used as given (as intersect_w_triangle does): distances are in units
+    # of their length, and each ray's answer is the single-triangle kernel's.
+    rays = Rays.from_odak(ray, normalize=False)
+    hit = mesh.intersect(rays, None if isinstance(triangles, Mesh) and backend == "auto" else backend)
     return torch.stack((hit.point, hit.normal), dim=1), hit.t, hit.index, hit.mask
 
 
@@ -767,8 +902,6 @@ class planar_mesh:
         """Grid points `[(n0 + 1) * (n1 + 1), 3]`, rotated and moved (differentiable)."""
         h = self.heights.reshape(self.X.shape)
         points = torch.stack((self.X, self.Y, h), -1).reshape(-1, 3)
-        from .tools import rotate_points
-
         points, _, _, _ = rotate_points(points, angles=self.angles, offset=self.offset)
         return points
 

@@ -237,3 +237,8 @@ __all__ = [
     "define_plane", "center_of_triangle", "get_triangle_normal", "intersect_w_surface", "is_it_on_triangle",
     "intersect_w_triangle", "refract", "reflect", "Rays",
 ]
+
+# Meshes (issue #3): many triangles at once, with occlusion.
+from .mesh import intersect_w_mesh, planar_mesh  # noqa: E402
+
+__all__ += ["intersect_w_mesh", "planar_mesh"]

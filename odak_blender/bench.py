@@ -252,7 +252,7 @@ def kernel_section(quick):
 def _table(headers, rows, keys, formats):
     lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
     for row in rows:
-        lines.append("| " + " | ".join(fmt(row[key]) for key, fmt in zip(keys, formats)) + " |")
+        lines.append("| " + " | ".join("-" if key not in row else fmt(row[key]) for key, fmt in zip(keys, formats)) + " |")
     return "\n".join(lines)
 
 
