@@ -4,6 +4,7 @@
   trace   the same without Blender: detector image and summary
   scenes  list the built-in scenes
   bench   error against run time of the core's methods (no Blender needed)
+  addon   `addon build`: the Blender extension zip (see addon/README.md)
 """
 import argparse
 import sys
@@ -100,6 +101,8 @@ def parser():
     bench.add_argument("--quick", action="store_true", help="fewer rays and steps (seconds instead of a minute)")
     bench.add_argument("--no-mesh", action="store_true", help="leave out the mesh rows")
     bench.set_defaults(run=_bench)
+    from .addon_build import add_subcommand  # `addon build`: the Blender extension zip (no torch needed)
+    add_subcommand(commands)
     return top
 
 
