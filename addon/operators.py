@@ -242,16 +242,6 @@ class ODAK_OT_add_detector(bpy.types.Operator):
         return {"FINISHED"}
 
 
-def keep_paths(rays, cap):
-    """The `keep_paths` for `core.scene.trace` that draws at most `cap` of `rays` emitted rays, evenly
-    spaced (the trace keeps every `rays // keep_paths`-th ray, which for keep_paths = cap can be a few more)."""
-    if cap <= 0 or rays <= 0:
-        return 0
-    if cap >= rays:
-        return rays
-    return rays // math.ceil(rays / cap)
-
-
 class ODAK_OT_trace(bpy.types.Operator):
     """Trace the marked sources through the marked elements to the detector: draw the ray paths as one
     object and show the detector's image on it"""
@@ -270,7 +260,7 @@ class ODAK_OT_trace(bpy.types.Operator):
         except reading.SceneError as error:
             return _fail(self, str(error))
         settings = context.scene.odak
-        keep = keep_paths(sum(source.count for source in built.scene.sources), int(settings.draw_rays))
+        keep = max(0, int(settings.draw_rays))  # the trace keeps min(keep, rays) evenly spaced rays
         try:
             with stack.torch.no_grad():
                 result = stack.scene.trace(built.scene, keep_paths=keep)

@@ -129,13 +129,19 @@ def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", esc
     elements = list(scene.elements)
     if scene.detector is not None:
         elements.append(Element("detector", scene.detector, "detect"))
+    if not elements:
+        raise ValueError("elements: the scene has no optical element and no detector: nothing to trace against")
     ids = torch.arange(m0, device=rays.device)
     medium = torch.full((m0,), float(scene.ambient_index), dtype=rays.dtype, device=rays.device)
     image = None
     if scene.detector is not None:
         width, height = scene.detector.resolution
         image = torch.zeros(height, width, dtype=rays.dtype, device=rays.device)
-    stride = max(1, m0 // keep_paths) if keep_paths else 0
+    # min(keep_paths, m0) emitted rays, evenly spaced, keep their paths.
+    keeps = None
+    if keep_paths:
+        keeps = torch.zeros(m0, dtype=torch.bool, device=rays.device)
+        keeps[torch.arange(min(keep_paths, m0), device=rays.device) * m0 // min(keep_paths, m0)] = True
     segments = []
     totals = {k: torch.zeros((), dtype=rays.dtype, device=rays.device) for k in ("detected", "absorbed", "escaped", "lost")}
     counts = {k: 0 for k in ("detected", "absorbed", "escaped", "lost", "tir")}
@@ -163,7 +169,7 @@ def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", esc
                 which = torch.where(closer & hit.mask, k, which)
                 best = best.nearest(hit)
         if keep_paths:
-            kept = ids % stride == 0
+            kept = keeps[ids]
             end = torch.where(best.mask.unsqueeze(-1), best.point, rays.origin + escape_length * rays.direction)
             if kept.any():
                 segments.append((rays.origin[kept], end[kept], rays.power[kept], ids[kept],

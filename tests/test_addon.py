@@ -528,10 +528,10 @@ def _optics_scene(rays=20000, rotation=0.0, medium="INDEX"):
 def test_trace_matches_the_core_on_the_same_scene(addon, scene, rotation, medium):
     scene.odak.draw_rays = 300
     detector, reference = _optics_scene(rotation=rotation, medium=medium)
-    with torch.no_grad():  # every 67th ray: at most 300 of the 20,000 (keep_paths=300 would give 304)
-        expected = trace(reference, keep_paths=20000 // math.ceil(20000 / 300))
+    with torch.no_grad():
+        expected = trace(reference, keep_paths=300)
     drawn = int(expected.paths.ray.unique().numel())
-    assert drawn == 299
+    assert drawn == 300
     assert bpy.ops.odak.trace() == {"FINISHED"}
     settings = scene.odak
     rays = settings.rays_object
@@ -552,7 +552,7 @@ def test_trace_matches_the_core_on_the_same_scene(addon, scene, rotation, medium
     assert settings.last_rays == 20000 and settings.last_detected_rays == expected.stats["detected_rays"]
     assert expected.stats["absorbed_rays"] > 0 and settings.traced
     assert settings.last_report.startswith("traced 20,000 rays in ")
-    assert f"drew 299 rays as {segments:,} segments" in settings.last_report
+    assert f"drew 300 rays as {segments:,} segments" in settings.last_report
     emission = detector.data.materials[0].node_tree.nodes["Emission"].inputs["Strength"].default_value
     assert emission == pytest.approx(1.0 / float(expected.image.max()), rel=1e-5)
 

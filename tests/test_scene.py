@@ -166,3 +166,15 @@ def test_gradients_reach_the_optics_through_the_detector():
     h = 1e-4
     numeric = (at(h) - at(-h)) / (2 * h)
     assert abs(float(x.grad) - numeric) < 1e-3 * max(1.0, abs(numeric))
+
+
+def test_kept_paths_never_exceed_the_request_and_an_empty_scene_is_refused():
+    detector = Detector([0.0, 0.0, 3.0], [0.0, 0.0, -1.0], (4.0, 4.0), (8, 8))
+    for rays, keep in ((20000, 300), (1000, 7), (10, 10), (5, 50)):
+        scene = Scene([ConeSource([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], half_angle=5.0, rays=rays)], [], detector=detector)
+        paths = trace(scene, keep_paths=keep).paths
+        kept = torch.unique(paths.ray)
+        assert len(kept) == min(keep, rays)  # every ray lands on the detector: one segment each
+        assert len(paths) == len(kept)
+    with pytest.raises(ValueError, match="no optical element and no detector"):
+        trace(Scene([PointSource([0.0, 0.0, 0.0], rays=10)], []))
