@@ -242,8 +242,12 @@ class Mesh:
             with torch.no_grad():
                 settled = _settle(self, origin[rows], direction[rows], embree_t[rows.cpu()], index[rows])
             again = _surface_hits(rays.select(rows), self, vertices, settled, checked=True)
-            hit = Hit(*(getattr(hit, name).index_put((rows,), getattr(again, name))
-                        for name in ("t", "point", "normal", "mask", "front", "index")))
+            names = ("t", "point", "normal", "mask", "front", "index")
+            if any(getattr(hit, n).requires_grad or getattr(again, n).requires_grad for n in names):
+                hit = Hit(*(getattr(hit, n).index_put((rows,), getattr(again, n)) for n in names))
+            else:  # nothing to differentiate: mend the few disputed rows in place
+                for n in names:
+                    getattr(hit, n).index_put_((rows,), getattr(again, n))
         return hit
 
 

@@ -216,7 +216,10 @@ def kernel_cases(count):
                   lambda o, d, c, r: kernels.sphere_intersect(o, d, c, r)[0], reference_sphere, "distance"))
     point = torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64)
     normal = torch.tensor([0.3, 0.4, 0.866], dtype=torch.float64)
-    cases.append(("plane", (origin, direction, point, normal),
+    # Rays within 1 degree of the plane are left out: there the distance's own condition
+    # number, 1 / cos(incidence), not the kernel, sets the error (4e-2 in float32 at 0.001 deg).
+    steep = (direction @ (normal / normal.norm())).abs() > math.sin(math.radians(1.0))
+    cases.append(("plane (rays > 1 deg from it)", (origin[steep], direction[steep], point, normal),
                   lambda o, d, p, n: kernels.plane_intersect(o, d, p, n)[0],
                   lambda o, d, p, n: _ld_dot(_ld(n), _ld(p) - _ld(o)) / _ld_dot(_ld(n), _ld(d)), "distance"))
     v0 = torch.tensor([-2.0, -2.0, 0.1], dtype=torch.float64)
