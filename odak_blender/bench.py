@@ -101,7 +101,9 @@ def relative_error(value, reference):
         return float("inf")
     if not both.any():
         return 0.0
-    return float(np.max(np.abs(value[both] - reference[both]) / np.abs(reference[both])))
+    # Relative to max(|t|, 1): a distance near zero (a ray starting near the surface) is
+    # judged by its absolute error in scene units, the others by their relative error.
+    return float(np.max(np.abs(value[both] - reference[both]) / np.maximum(np.abs(reference[both]), 1)))
 
 
 def vector_error(value, reference):
@@ -248,7 +250,7 @@ def kernel_section(quick):
             error = relative_error(out, reference) if kind == "distance" else vector_error(out, reference)
             rows.append(dict(kernel=name, dtype=str(dtype).replace("torch.", ""), rays=count, time_s=elapsed,
                              ns_per_ray=elapsed / count * 1e9, worst_error=error,
-                             note="relative distance error" if kind == "distance" else "abs. error of unit direction"))
+                             note="distance error / max(distance, 1)" if kind == "distance" else "abs. error of unit direction"))
     return rows
 
 
@@ -264,7 +266,7 @@ def _g(x):
 
 
 def _e(x):
-    return "inf" if x == float("inf") else f"{x:.2e}"
+    return "-" if x != x else ("inf" if x == float("inf") else f"{x:.2e}")
 
 
 def _ms(x):
