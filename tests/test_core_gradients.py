@@ -10,13 +10,9 @@ from torch.autograd import gradcheck
 import core
 from core import kernels, tools
 from core import raytracing as rt
+from reference import unit
 
 F64 = torch.float64
-
-
-def unit(v):
-    v = np.asarray(v, np.float64)
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
 def leaf(array):

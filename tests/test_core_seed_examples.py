@@ -8,17 +8,9 @@ import torch
 
 from core import raytracing as rt
 from core import tools
+from reference import unit, to64
 
 F32_EPS = float(np.finfo(np.float32).eps)
-
-
-def unit(v):
-    v = np.asarray(v, np.float64)
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
-def to64(x):
-    return x.detach().to(torch.float64).cpu().numpy()
 
 
 # ----------------------------------------------------------------------------- (1) rays

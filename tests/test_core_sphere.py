@@ -12,14 +12,10 @@ import torch
 
 import core
 from core import raytracing as rt
-
-EPS = {torch.float32: float(np.finfo(np.float32).eps), torch.float64: float(np.finfo(np.float64).eps)}
+from reference import EPS, unit, to64
 
 
 # ----------------------------------------------------------------------------- reference
-def unit(v):
-    v = np.asarray(v, np.float64)
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
 def ref_sphere(o, d, c, r):
@@ -47,10 +43,6 @@ def nearest_in_front(t1, t2):
     """The nearest positive root (inf where none); for rays that do not start on the surface."""
     with np.errstate(invalid="ignore"):
         return np.where(t1 > 0, t1, np.where(t2 > 0, t2, np.inf))
-
-
-def to64(x):
-    return x.detach().to(torch.float64).cpu().numpy()
 
 
 def make_rays(origin, direction, dtype):

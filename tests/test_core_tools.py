@@ -13,12 +13,7 @@ from PIL import Image
 
 from core import raytracing as rt
 from core import tools
-
-EPS = {torch.float32: float(np.finfo(np.float32).eps), torch.float64: float(np.finfo(np.float64).eps)}
-
-
-def to64(x):
-    return x.detach().to(torch.float64).cpu().numpy()
+from reference import EPS, to64
 
 
 def rx(a):

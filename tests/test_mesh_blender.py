@@ -79,7 +79,7 @@ def test_icosphere_against_blender(backend):
     assert triangles.shape[0] == len(bm.faces) == 1280
     tree = BVHTree.FromBMesh(bm, epsilon=0.0)
     origin, direction = random_rays(20000, 3.0, 1.0, seed=1)
-    compare(triangles, faces, tree, origin, direction, backend)
+    assert compare(triangles, faces, tree, origin, direction, backend) >= 0.9999
     bm.free()
 
 
@@ -94,7 +94,7 @@ def test_subdivided_monkey_with_quads_against_blender(backend):
     assert len(bm.faces) < triangles.shape[0]  # there are quads
     tree = BVHTree.FromBMesh(bm, epsilon=0.0)
     origin, direction = random_rays(30000, 3.0, 1.2, seed=2)
-    compare(triangles, faces, tree, origin, direction, backend)
+    assert compare(triangles, faces, tree, origin, direction, backend) >= 0.9999
     bm.free()
 
 
@@ -106,7 +106,7 @@ def test_random_triangle_soup_against_blender(backend):
     tree = BVHTree.FromPolygons([tuple(v) for v in soup.reshape(-1, 3)], [(3 * i, 3 * i + 1, 3 * i + 2) for i in range(1500)],
                                 all_triangles=True, epsilon=0.0)
     origin, direction = random_rays(30000, 4.0, 1.2, seed=4)
-    compare(torch.tensor(soup), list(range(1500)), tree, origin, direction, backend)
+    assert compare(torch.tensor(soup), list(range(1500)), tree, origin, direction, backend) >= 0.9999
 
 
 def test_seed_render_scene_against_blender():
