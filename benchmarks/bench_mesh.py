@@ -33,16 +33,7 @@ import torch  # noqa: E402
 
 from core import Mesh, Rays, raytracing, tools  # noqa: E402
 from core.mesh import EmbreeIndex, TorchBVH, embree_available, icosphere  # noqa: E402
-
-
-def best(fn, repeats=3):
-    fn()
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        samples.append(time.perf_counter() - start)
-    return min(samples)
+from odak_blender.bench import best_time as best  # noqa: E402
 
 
 def once(fn):

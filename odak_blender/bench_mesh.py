@@ -13,18 +13,9 @@ import torch
 from core import Mesh, Rays
 from core.mesh import EmbreeIndex, embree_available, icosphere
 
+from .bench import best_time
+
 LD = np.longdouble
-
-
-def best_time(fn, repeats=3):
-    """Best wall time of `repeats` calls after one warm-up call."""
-    fn()
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        samples.append(time.perf_counter() - start)
-    return min(samples)
 
 
 def reference_distance(origin, direction, triangles, index):
