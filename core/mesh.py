@@ -231,8 +231,7 @@ class Mesh:
             if backend == "torch":
                 index = self.bvh(dtype).search(origin, direction)
             else:
-                index, embree_t = self.embree().query(origin, direction)
-                index = index.to(self.device)
+                index = self.embree().query(origin, direction, distances=False).to(self.device)
         hit = _surface_hits(rays, self, vertices, index, checked=backend == "torch")
         if backend == "torch":
             return hit
@@ -240,7 +239,9 @@ class Mesh:
         if bool(disputed.any()):
             rows = disputed.nonzero().squeeze(1)
             with torch.no_grad():
-                settled = _settle(self, origin[rows], direction[rows], embree_t[rows.cpu()], index[rows])
+                # Embree's distances for the few disputed rays (the same jittered query again).
+                _, embree_t = self.embree().query(origin[rows], direction[rows])
+                settled = _settle(self, origin[rows], direction[rows], embree_t, index[rows])
             again = _surface_hits(rays.select(rows), self, vertices, settled, checked=True)
             names = ("t", "point", "normal", "mask", "front", "index")
             if any(getattr(hit, n).requires_grad or getattr(again, n).requires_grad for n in names):
@@ -334,12 +335,13 @@ class EmbreeIndex:
         one = np.zeros((1, 3), np.float32)
         self.scene.run(one, one + np.float32([0, 0, 1]), output=1)
 
-    def query(self, origin, direction, jitter=True, threads=None):
+    def query(self, origin, direction, jitter=True, threads=None, distances=True):
         """Nearest hit per ray (float32), the rays split over threads.
 
         origin, direction `[m, 3]` tensors. With `jitter`, each ray is first moved
         sideways (see the class notes). Returns CPU tensors `(primitive [m] int64, -1 for
-        a miss; t [m] float32, inf for a miss)`.
+        a miss; t [m] float32, inf for a miss)`; with `distances=False` only the
+        primitives (Embree then fills no per-ray records, which saves a few percent).
         """
         import numpy as np
 
@@ -362,8 +364,11 @@ class EmbreeIndex:
 
             def work(i):
                 lo, hi = bounds[i], bounds[i + 1]
+                if not distances:
+                    prim[lo:hi] = self.scene.run(o[lo:hi], d[lo:hi], query="INTERSECT")  # -1 for a miss
+                    return
                 out = self.scene.run(o[lo:hi], d[lo:hi], query="INTERSECT", output=1)
-                prim[lo:hi] = out["primID"]  # -1 for a miss
+                prim[lo:hi] = out["primID"]
                 t[lo:hi] = out["tfar"]
 
             if parts == 1:
@@ -371,6 +376,8 @@ class EmbreeIndex:
             else:
                 list(_pool().map(work, range(parts)))
         prim = torch.from_numpy(prim).long()
+        if not distances:
+            return prim
         t = torch.from_numpy(t)
         return prim, torch.where(prim >= 0, t, torch.full_like(t, float("inf")))
 
@@ -544,7 +551,7 @@ def _surface_hits(rays, mesh, vertices, index, checked):
             u = torch.linalg.vecdot(w, a1)
             v = torch.linalg.vecdot(w, a2)
             clear = ((u >= CHECK_MARGIN) & (v >= CHECK_MARGIN) & (1 - u - v >= CHECK_MARGIN)
-                     & (t > CHECK_MARGIN * (o.abs().amax(-1) + t.abs())))
+                     & (t > CHECK_MARGIN / (1 - CHECK_MARGIN) * o.abs().amax(-1)))  # t > M (|o| + t)
             mask = clear
             unsure = (~clear).nonzero().squeeze(1)
             if unsure.numel():
@@ -561,12 +568,13 @@ def _surface_hits(rays, mesh, vertices, index, checked):
         return Hit(t, point, normal, mask, front, chosen)
     origin = rays.origin
     full = lambda shape, value, dtype: torch.full(shape, value, dtype=dtype, device=origin.device)
-    return Hit(full((m,), float("inf"), origin.dtype).index_put_((rows,), t),
-               origin.index_put((rows,), point),
-               full((m, 3), 0.0, origin.dtype).index_put_((rows,), normal),
-               full((m,), False, torch.bool).index_put_((rows,), mask),
-               full((m,), False, torch.bool).index_put_((rows,), front),
-               full((m,), -1, torch.long).index_put_((rows,), chosen))
+    # index_copy: the hits back into per-ray arrays (faster than index_put here).
+    return Hit(full((m,), float("inf"), origin.dtype).index_copy(0, rows, t),
+               origin.index_copy(0, rows, point),
+               full((m, 3), 0.0, origin.dtype).index_copy(0, rows, normal),
+               full((m,), False, torch.bool).index_copy_(0, rows, mask),
+               full((m,), False, torch.bool).index_copy_(0, rows, front),
+               full((m,), -1, torch.long).index_copy_(0, rows, chosen))
 
 
 # ----------------------------------------------------------------- torch search

@@ -39,8 +39,9 @@ class Rays:
     def from_odak(cls, ray, normalize=True, **extra):
         """From Odak's `[m, 2, 3]` (or `[2, 3]`) layout; directions are normalized unless told not to."""
         ray = _checks.rays(ray)
-        direction = kernels.normalize(ray[:, 1]) if normalize else ray[:, 1]
-        return cls(ray[:, 0], direction, **extra)
+        # Contiguous copies: the strided rows of [m, 2, 3] slow every later operation.
+        direction = kernels.normalize(ray[:, 1]) if normalize else ray[:, 1].contiguous()
+        return cls(ray[:, 0].contiguous(), direction, **extra)
 
     def to_odak(self):
         """Odak's `[m, 2, 3]` layout: row 0 the start points, row 1 the directions."""
