@@ -232,7 +232,7 @@ class Mesh:
                 index = self.bvh(dtype).search(origin, direction)
             else:
                 index = self.embree().query(origin, direction, distances=False).to(self.device)
-        hit = _surface_hits(rays, self, vertices, index, checked=backend == "torch")
+        hit = _surface_hits(rays, self, vertices, index, checked=backend == "torch", settle_later=backend != "torch")
         if backend == "torch":
             return hit
         disputed = (index >= 0) & ~hit.mask
@@ -514,7 +514,7 @@ def face_table(v0, v1, v2):
     return torch.cat((v0, n, a1, a2, kernels.normalize(n)), -1)
 
 
-def _surface_hits(rays, mesh, vertices, index, checked):
+def _surface_hits(rays, mesh, vertices, index, checked, settle_later=False):
     """Differentiable hit record of each ray with its chosen face (`index`, -1: miss).
 
     The second phase: for the chosen face alone the distance to its plane, the point,
@@ -558,7 +558,9 @@ def _surface_hits(rays, mesh, vertices, index, checked):
                 tri = vertices.detach()[mesh.faces[chosen[unsure]]]
                 _, _, ok = kernels.triangle_intersect(o[unsure], d[unsure], tri[:, 0], tri[:, 1], tri[:, 2])
                 mask = clear.index_put((unsure,), ok)
-        if not bool(mask.all()):
+        # settle_later: the caller replaces every rejected row (Mesh.intersect does), so
+        # their values need not be reset here.
+        if not settle_later and not bool(mask.all()):
             t = torch.where(mask, t, torch.full_like(t, float("inf")))
             point = torch.where(mask.unsqueeze(-1), point, o)
             normal = torch.where(mask.unsqueeze(-1), normal, torch.zeros_like(normal))
