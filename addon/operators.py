@@ -66,20 +66,11 @@ def _mesh_object(name, bm):
     return bpy.data.objects.new(name, mesh)
 
 
-def _quad(name, width, height, uv=False):
+def _quad(blender, name, width, height, uv=False):
     """A `width x height` rectangle in the local XY plane, centred, facing +Z (UVs: u along +X, v along +Y)."""
     w, h = width / 2, height / 2
-    mesh = bpy.data.meshes.new(name)
-    mesh.vertices.add(4)
-    mesh.vertices.foreach_set("co", np.array([-w, -h, 0, w, -h, 0, w, h, 0, -w, h, 0], dtype=np.float32))
-    mesh.loops.add(4)
-    mesh.loops.foreach_set("vertex_index", np.arange(4, dtype=np.int32))
-    mesh.polygons.add(1)
-    mesh.polygons.foreach_set("loop_start", np.zeros(1, dtype=np.int32))
-    mesh.update(calc_edges=True)
-    if uv:
-        mesh.uv_layers.new(name="UVMap").data.foreach_set("uv", np.array([0, 0, 1, 0, 1, 1, 0, 1], dtype=np.float32))
-    return bpy.data.objects.new(name, mesh)
+    corners = np.array([[-w, -h, 0], [w, -h, 0], [w, h, 0], [-w, h, 0]], dtype=np.float32)
+    return bpy.data.objects.new(name, blender.quad_mesh(name, corners, uv=uv))
 
 
 class ODAK_OT_mark(bpy.types.Operator):
@@ -203,7 +194,7 @@ class ODAK_OT_add_mirror_plane(bpy.types.Operator):
         stack = _stack_or_report(self, context)
         if stack is None:
             return {"CANCELLED"}
-        obj = _quad("Mirror", self.size, self.size)
+        obj = _quad(stack.blender, "Mirror", self.size, self.size)
         obj.data.materials.append(stack.blender.mirror_material(name=f"{obj.name} mirror"))
         _place(context, obj)
         obj.odak.interaction = "REFLECT"
@@ -232,7 +223,7 @@ class ODAK_OT_add_detector(bpy.types.Operator):
         stack = _stack_or_report(self, context)
         if stack is None:
             return {"CANCELLED"}
-        obj = _place(context, _quad("Detector", width, height, uv=True))
+        obj = _place(context, _quad(stack.blender, "Detector", width, height, uv=True))
         obj.odak.resolution = (columns, rows)
         obj.odak.role = "DETECTOR"
         others = _unmark_other_detectors(context, obj)

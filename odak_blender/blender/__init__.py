@@ -21,7 +21,7 @@ from ._camera import add_camera, camera_frame, camera_matrix_world
 from ._color import power_to_rgb, wavelength_to_rgb
 from ._geometry import (COLOR_ATTRIBUTE, VALUE_ATTRIBUTE, add_core_mesh, add_detector, add_mesh, add_paths,
                         add_planar_mesh, add_plane, add_points, add_ray_paths, add_rays, add_segments, add_sphere,
-                        add_triangles, core_mesh_from_object, image_pixels, mesh_from_object, rectangle,
+                        add_triangles, core_mesh_from_object, image_pixels, mesh_from_object, quad_mesh, rectangle,
                         sphere_geometry, triangles_from_object)
 from ._io import atomic_path, configure_cycles, open_blend, read_image, render, save_blend
 from ._materials import (diffuse_material, emission_material, glass_material, ior_of, material_for_element,
@@ -55,7 +55,7 @@ __all__ = [
     "empty_scene", "set_background", "add_light", "add_camera", "camera_frame", "camera_matrix_world",
     "add_segments", "add_paths", "add_rays", "add_ray_paths", "add_mesh", "add_sphere", "add_plane",
     "add_planar_mesh", "add_triangles", "add_core_mesh", "add_points", "add_detector", "add_surface",
-    "mesh_from_object", "triangles_from_object", "core_mesh_from_object",
+    "mesh_from_object", "triangles_from_object", "core_mesh_from_object", "quad_mesh",
     "glass_material", "mirror_material", "diffuse_material", "emission_material", "material_for_element", "ior_of",
     "render", "save_blend", "open_blend", "read_image", "image_pixels", "atomic_path", "configure_cycles",
     "wavelength_to_rgb", "power_to_rgb", "rectangle", "sphere_geometry", "COLOR_ATTRIBUTE", "VALUE_ATTRIBUTE",

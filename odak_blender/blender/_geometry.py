@@ -237,7 +237,9 @@ def rectangle(center, normal, size, up=None):
     return torch.stack((center - r - u, center + r - u, center + r + u, center - r + u))
 
 
-def _quad_object(name, corners, material, collection, kind, uv=False):
+def quad_mesh(name, corners, uv=False):
+    """A one-face mesh datablock over four `corners` `[4, 3]` (counter-clockwise seen from
+    the side the face normal points to); with `uv`, UVs (0,0) (1,0) (1,1) (0,1) on them."""
     mesh = bpy.data.meshes.new(name)
     mesh.vertices.add(4)
     mesh.vertices.foreach_set("co", array(corners, "corners", (4, 3)).reshape(-1))
@@ -249,6 +251,11 @@ def _quad_object(name, corners, material, collection, kind, uv=False):
     if uv:
         layer = mesh.uv_layers.new(name="UVMap")
         layer.data.foreach_set("uv", np.array([0, 0, 1, 0, 1, 1, 0, 1], dtype=np.float32))
+    return mesh
+
+
+def _quad_object(name, corners, material, collection, kind, uv=False):
+    mesh = quad_mesh(name, corners, uv)
     if material is not None:
         mesh.materials.append(material)
     return new_object(name, mesh, collection, kind=kind)
