@@ -25,22 +25,25 @@ def _rotation(angle, axis):
     return torch.stack([torch.stack(row, -1) for row in rows], -2)
 
 
+def _axis_matrix(angle, axis):
+    angle = _checks.as_tensor(angle, "angle")
+    mats = _rotation(angle.reshape(-1), axis)
+    return mats[0] if angle.numel() == 1 else mats
+
+
 def rotmatx(angle):
     """Rotation matrix about X for an angle in degrees (`[3, 3]`, or `[k, 3, 3]` for `[k]`)."""
-    angle = _checks.as_tensor(angle, "angle")
-    return _rotation(angle.reshape(-1), 0).squeeze(0) if angle.numel() == 1 else _rotation(angle.reshape(-1), 0)
+    return _axis_matrix(angle, 0)
 
 
 def rotmaty(angle):
     """Rotation matrix about Y for an angle in degrees."""
-    angle = _checks.as_tensor(angle, "angle")
-    return _rotation(angle.reshape(-1), 1).squeeze(0) if angle.numel() == 1 else _rotation(angle.reshape(-1), 1)
+    return _axis_matrix(angle, 1)
 
 
 def rotmatz(angle):
     """Rotation matrix about Z for an angle in degrees."""
-    angle = _checks.as_tensor(angle, "angle")
-    return _rotation(angle.reshape(-1), 2).squeeze(0) if angle.numel() == 1 else _rotation(angle.reshape(-1), 2)
+    return _axis_matrix(angle, 2)
 
 
 def rotate_points(point, angles=[[0.0, 0.0, 0.0]], mode="XYZ", origin=[[0.0, 0.0, 0.0]], offset=[[0.0, 0.0, 0.0]]):
