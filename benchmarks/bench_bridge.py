@@ -29,10 +29,12 @@ import torch  # noqa: E402
 from odak_blender import blender  # noqa: E402
 
 
-def one_object_per_ray(starts, ends, radius=0.002):
-    """The old way: a poly curve object per ray, made through bpy.data and linked to the scene."""
+def one_object_per_ray(starts, ends, colors=None, radius=0.002):
+    """The old way: a poly curve object per ray, made through bpy.data and linked to the scene;
+    with `colors`, each ray also gets an emission material of its own colour."""
     collection = bpy.context.scene.collection
-    for index, (start, end) in enumerate(zip(starts.tolist(), ends.tolist())):
+    colors = [None] * len(starts) if colors is None else colors.tolist()
+    for index, (start, end, color) in enumerate(zip(starts.tolist(), ends.tolist(), colors)):
         curve = bpy.data.curves.new(f"ray {index}", type="CURVE")
         curve.dimensions = "3D"
         curve.bevel_depth = radius
@@ -40,21 +42,8 @@ def one_object_per_ray(starts, ends, radius=0.002):
         spline.points.add(1)
         spline.points[0].co = (*start, 1.0)
         spline.points[1].co = (*end, 1.0)
-        collection.objects.link(bpy.data.objects.new(f"ray {index}", curve))
-
-
-def one_object_per_ray_coloured(starts, ends, colors, radius=0.002):
-    """As above, each ray with an emission material of its own colour."""
-    collection = bpy.context.scene.collection
-    for index, (start, end, color) in enumerate(zip(starts.tolist(), ends.tolist(), colors.tolist())):
-        curve = bpy.data.curves.new(f"ray {index}", type="CURVE")
-        curve.dimensions = "3D"
-        curve.bevel_depth = radius
-        spline = curve.splines.new("POLY")
-        spline.points.add(1)
-        spline.points[0].co = (*start, 1.0)
-        spline.points[1].co = (*end, 1.0)
-        curve.materials.append(blender.emission_material(color, name=f"ray {index}"))
+        if color is not None:
+            curve.materials.append(blender.emission_material(color, name=f"ray {index}"))
         collection.objects.link(bpy.data.objects.new(f"ray {index}", curve))
 
 
@@ -99,7 +88,7 @@ def main(argv=None):
     per_small = best_of(lambda: one_object_per_ray(starts[:small], ends[:small]), args.repeats) / small
     per_large = best_of(lambda: one_object_per_ray(starts[:large], ends[:large]), 1) / large
     colors = blender.wavelength_to_rgb(wavelength[:small].numpy())
-    per_coloured = best_of(lambda: one_object_per_ray_coloured(starts[:small], ends[:small], colors), args.repeats) / small
+    per_coloured = best_of(lambda: one_object_per_ray(starts[:small], ends[:small], colors[:small]), args.repeats) / small
     few = max(1, small // 5)
     per_odak = best_of(lambda: odak_cylinders(starts[:few], ends[:few]), 1) / few
     scaled = per_small * args.segments
