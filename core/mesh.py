@@ -191,13 +191,25 @@ class Mesh:
         return self._cached("rings", build)
 
     def face_table(self, dtype=None):
-        """The per-face table of `face_table` `[F, 15]` (no gradients; built on first use)."""
+        """The per-face vectors of `face_table`, each `[F, 3]`, and the largest finite
+        vertex coordinate (no gradients; built on first use)."""
         dtype = dtype or self.dtype
 
         def build():
             v = self.vertices.detach().to(dtype)
-            return face_table(v[self.faces[:, 0]], v[self.faces[:, 1]], v[self.faces[:, 2]]).contiguous()
+            vectors = tuple(x.contiguous() for x in face_table(v[self.faces[:, 0]], v[self.faces[:, 1]], v[self.faces[:, 2]]))
+            finite = v[torch.isfinite(v).all(-1)]
+            return vectors, float(finite.abs().max()) if finite.numel() else 0.0
         return self._cached(("faces", dtype), build)
+
+    def padded_normals(self, dtype=None):
+        """The unit face normals `[F + 1, 3]` after a zero row (for misses): row
+        `index + 1` is the normal of a hit record's face."""
+        dtype = dtype or self.dtype
+        def build():
+            unit = self.face_table(dtype)[0][4]
+            return torch.cat((unit.new_zeros(1, 3), unit))
+        return self._cached(("normals", dtype), build)
 
     def bounding_spheres(self, dtype=None):
         """Per face a centre `[F, 3]` and a radius `[F]` (widened by rounding) enclosing it."""
@@ -217,6 +229,12 @@ class Mesh:
 
     def intersect(self, rays: Rays, backend=None) -> Hit:
         """The nearest hit of each ray (`Hit`, differentiable), see the class notes."""
+        return self._intersect(rays, backend)
+
+    def _intersect(self, rays, backend=None, out=None):
+        """`intersect`; where nothing needs gradients, the points and normals are
+        written into `out` `[m, 2, 3]` (Odak's layout) when given, and the hit record's
+        `point` and `normal` are views of it."""
         if not isinstance(rays, Rays):
             raise TypeError(f"rays: expected core.Rays, got {type(rays).__name__} (use Rays.from_odak for [m, 2, 3])")
         if rays.device != self.device:
@@ -232,12 +250,10 @@ class Mesh:
                 index = self.bvh(dtype).search(origin, direction)
             else:
                 index = self.embree().query(origin, direction, distances=False).to(self.device)
-        hit = _surface_hits(rays, self, vertices, index, checked=backend == "torch", settle_later=backend != "torch")
         if backend == "torch":
-            return hit
-        disputed = (index >= 0) & ~hit.mask
-        if bool(disputed.any()):
-            rows = disputed.nonzero().squeeze(1)
+            return _surface_hits(rays, self, vertices, index, checked=True, out=out)
+        hit, rows = _surface_hits(rays, self, vertices, index, checked=False, settle_later=True, out=out)
+        if rows.numel():
             with torch.no_grad():
                 # Embree's distances for the few disputed rays (the same jittered query again).
                 _, embree_t = self.embree().query(origin[rows], direction[rows])
@@ -297,6 +313,12 @@ JITTER = 2.0 ** -20
 # Two fixed sideways directions; each ray takes the one it is less aligned with.
 _SIDE_A = (0.48507125, 0.72760688, 0.48507125)
 _SIDE_B = (-0.6, 0.0, 0.8)
+_SIDES = torch.tensor((_SIDE_B, _SIDE_A))
+# Rays per Embree call. Each thread of a query works through its share in pieces this
+# small, so the torch operations around each call stay below torch's parallel grain
+# (32768 elements) and run on that thread alone: OpenMP workers would otherwise wake
+# and spin on the cores that the other Embree threads need.
+QUERY_CHUNK = 10922
 
 
 class EmbreeIndex:
@@ -343,43 +365,41 @@ class EmbreeIndex:
         a miss; t [m] float32, inf for a miss)`; with `distances=False` only the
         primitives (Embree then fills no per-ray records, which saves a few percent).
         """
-        import numpy as np
-
         o = origin.detach().to("cpu", torch.float32)
-        d = direction.detach().to("cpu", torch.float32).contiguous()
-        if jitter and o.shape[0]:
-            a = torch.tensor(_SIDE_A, dtype=torch.float32)
-            side = torch.where(((d @ a).abs() < 0.75)[:, None], a, torch.tensor(_SIDE_B, dtype=torch.float32))
-            shift = JITTER * torch.clamp(o.abs().amax(-1), min=self.scale)
-            o = torch.addcmul(o, shift[:, None], side)
-        o = o.contiguous().numpy()
-        d = d.numpy()
+        d = direction.detach().to("cpu", torch.float32)
         m = o.shape[0]
-        prim = np.empty(m, np.int32)
-        t = np.empty(m, np.float32)
-        if m:
-            threads = threads or (os.cpu_count() or 1)
-            parts = max(1, min(threads, m // 16384))
-            bounds = [round(i * m / parts) for i in range(parts + 1)]
+        prim = torch.empty(m, dtype=torch.long)
+        t = torch.empty(m, dtype=torch.float32) if distances else None
+        bounds = list(range(0, m, QUERY_CHUNK)) + [m]
+        spans = list(zip(bounds[:-1], bounds[1:]))
 
-            def work(i):
-                lo, hi = bounds[i], bounds[i + 1]
-                if not distances:
-                    prim[lo:hi] = self.scene.run(o[lo:hi], d[lo:hi], query="INTERSECT")  # -1 for a miss
-                    return
-                out = self.scene.run(o[lo:hi], d[lo:hi], query="INTERSECT", output=1)
-                prim[lo:hi] = out["primID"]
-                t[lo:hi] = out["tfar"]
+        def work(part):
+            for lo, hi in part:
+                oo, dd = o[lo:hi], d[lo:hi].contiguous()
+                oo = self._jitter(oo, dd) if jitter else oo.contiguous()
+                if not distances:  # -1 for a miss
+                    prim[lo:hi] = torch.from_numpy(self.scene.run(oo.numpy(), dd.numpy(), query="INTERSECT"))
+                    continue
+                out = self.scene.run(oo.numpy(), dd.numpy(), query="INTERSECT", output=1)
+                prim[lo:hi] = torch.from_numpy(out["primID"])
+                t[lo:hi] = torch.from_numpy(out["tfar"])
 
-            if parts == 1:
-                work(0)
-            else:
-                list(_pool().map(work, range(parts)))
-        prim = torch.from_numpy(prim).long()
+        threads = max(1, min(threads or (os.cpu_count() or 1), len(spans)))
+        if threads == 1:
+            work(spans)
+        else:
+            list(_pool().map(work, [spans[i::threads] for i in range(threads)]))
         if not distances:
             return prim
-        t = torch.from_numpy(t)
-        return prim, torch.where(prim >= 0, t, torch.full_like(t, float("inf")))
+        return prim, t.masked_fill_(prim < 0, float("inf"))
+
+    def _jitter(self, o, d):
+        """The query's start points `o` moved sideways (see the class notes), float32."""
+        d0, d1, d2 = d.unbind(-1)  # by columns: see _dot3
+        along = (d0 * _SIDE_A[0]).add_(d1, alpha=_SIDE_A[1]).add_(d2, alpha=_SIDE_A[2]).abs_()
+        side = _SIDES.index_select(0, (along < 0.75).to(torch.int32))  # faster than a broadcast where
+        shift = _inf_norm(o).clamp_(min=self.scale).mul_(JITTER)
+        return torch.addcmul(o, shift.unsqueeze(-1), side)
 
 
 def _judge(origin, direction, vertices, faces, index):
@@ -501,21 +521,36 @@ CHECK_MARGIN = 2.0 ** -10
 
 
 def face_table(v0, v1, v2):
-    """Per face what the second phase needs, `[..., 15]`: the first vertex, the normal
-    `n = (v1 - v0) x (v2 - v0)`, the two dual vectors `(e2 x n) / n.n` and
+    """Per face what the second phase needs, five `[..., 3]` vectors: the first vertex,
+    the normal `n = (v1 - v0) x (v2 - v0)`, the two dual vectors `(e2 x n) / n.n` and
     `(n x e1) / n.n` whose dot products with `p - v0` are the barycentric weights of v1
     and v2 for a point p in the plane, and the unit normal (zero for degenerate faces)."""
     e1, e2 = v1 - v0, v2 - v0
     n = torch.linalg.cross(e1, e2)
-    nn = torch.linalg.vecdot(n, n).unsqueeze(-1)
+    nn = _dot3(n, n).unsqueeze(-1)
     inv = kernels.safe_divide(torch.ones_like(nn), nn)
-    a1 = torch.linalg.cross(e2, n) * inv
-    a2 = torch.linalg.cross(n, e1) * inv
-    return torch.cat((v0, n, a1, a2, kernels.normalize(n)), -1)
+    return v0, n, torch.linalg.cross(e2, n) * inv, torch.linalg.cross(n, e1) * inv, kernels.normalize(n)
 
 
-def _surface_hits(rays, mesh, vertices, index, checked, settle_later=False):
-    """Differentiable hit record of each ray with its chosen face (`index`, -1: miss).
+def _dot3(a, b):
+    """Dot product over a last dimension of 3, by columns (a few times faster than
+    `(a * b).sum(-1)` for long `[k, 3]` tensors, whose rows are too short to reduce)."""
+    a0, a1, a2 = a.unbind(-1)
+    b0, b1, b2 = b.unbind(-1)
+    return torch.addcmul(torch.addcmul(a0 * b0, a1, b1), a2, b2)
+
+
+def _inf_norm(a):
+    """max(|a_x|, |a_y|, |a_z|) over a last dimension of 3."""
+    a0, a1, a2 = a.abs().unbind(-1)
+    return torch.maximum(torch.maximum(a0, a1), a2)
+
+
+def _surface_hits(rays, mesh, vertices, index, checked, settle_later=False, out=None):
+    """Differentiable hit record of each ray with its chosen face (`index`, -1: miss);
+    with `settle_later`, `(hit, rejected)`: also the rows whose candidate the kernel
+    rejected, left for the caller to settle (their values are not reset). Points and
+    normals go into `out` `[m, 2, 3]` when it is given and nothing needs gradients.
 
     The second phase: for the chosen face alone the distance to its plane, the point,
     the unit normal (right-hand rule) and the side are recomputed in torch, so gradients
@@ -524,59 +559,76 @@ def _surface_hits(rays, mesh, vertices, index, checked, settle_later=False):
     triangle and clearly in front (by CHECK_MARGIN) are, the others are judged by the
     watertight kernel (`core.kernels.triangle_intersect`), and `mask` is false where it
     rejects them. Values agree with `core.surfaces.hit_on_triangles` to rounding;
-    misses put no NaN into gradients. The per-face table comes from the mesh's cache
+    misses put no NaN into gradients. The per-face vectors come from the mesh's cache
     unless the vertices require grad.
+
+    The work is done on the hit rows alone, `[k, 3]` tensors whose dot products are
+    taken by columns (`_dot3`), and scattered back in place.
     """
     m = len(rays)
-    rows = (index >= 0).nonzero().squeeze(1)
-    every = rows.numel() == m
-    o = rays.origin if every else rays.origin.index_select(0, rows)
-    d = rays.direction if every else rays.direction.index_select(0, rows)
-    chosen = index if every else index.index_select(0, rows)
-    if vertices.requires_grad and torch.is_grad_enabled():
+    origin, direction = rays.origin, rays.direction
+    miss = index < 0
+    rows = (~miss).nonzero().squeeze(1)
+    o, d, chosen = origin.index_select(0, rows), direction.index_select(0, rows), index.index_select(0, rows)
+    graded = vertices.requires_grad and torch.is_grad_enabled()
+    if graded:
         corners = mesh.faces.index_select(0, chosen)
-        table = face_table(*(vertices.index_select(0, corners[:, k]) for k in range(3)))
+        v0, n, a1, a2, normal = face_table(*(vertices.index_select(0, corners[:, k]) for k in range(3)))
+        scale = None
     else:
-        table = mesh.face_table(vertices.dtype).index_select(0, chosen)
-    v0, n, a1, a2, normal = table[:, 0:3], table[:, 3:6], table[:, 6:9], table[:, 9:12], table[:, 12:15]
-    den = torch.linalg.vecdot(n, d)
-    t = kernels.safe_divide(torch.linalg.vecdot(n, v0 - o), den)
-    point = torch.addcmul(o, t.unsqueeze(-1), d)
+        (v0, n, a1, a2, unit), scale = mesh.face_table(vertices.dtype)
+        v0, n, a1, a2 = (x.index_select(0, chosen) for x in (v0, n, a1, a2))
+    den = _dot3(n, d)
+    t = kernels.safe_divide(_dot3(n, v0 - o), den)
     front = den < 0
-    if checked:
-        mask = torch.ones_like(front)
-    else:
+    mask = None
+    rejected, removed = rows[:0], False
+    if not checked:
         with torch.no_grad():
-            w = point - v0
-            u = torch.linalg.vecdot(w, a1)
-            v = torch.linalg.vecdot(w, a2)
-            clear = ((u >= CHECK_MARGIN) & (v >= CHECK_MARGIN) & (1 - u - v >= CHECK_MARGIN)
-                     & (t > CHECK_MARGIN / (1 - CHECK_MARGIN) * o.abs().amax(-1)))  # t > M (|o| + t)
-            mask = clear
+            if scale is None:
+                finite = vertices.detach()[torch.isfinite(vertices.detach()).all(-1)]
+                scale = float(finite.abs().max()) if finite.numel() else 0.0
+            w = torch.addcmul(o, t.unsqueeze(-1), d).sub_(v0)
+            u, v = _dot3(w, a1), _dot3(w, a2)
+            # Clearly in front: the kernel's self-hit bound, in units of t, is below
+            # eps (|o| + max |v - o|) / |d|_inf <= eps (2 |o| + scale) / |d|_inf.
+            reach = CHECK_MARGIN / (1 - CHECK_MARGIN) * (2 * float(o.abs().max()) + scale) if o.numel() else 0.0
+            clear = ((u >= CHECK_MARGIN) & (v >= CHECK_MARGIN) & (u + v <= 1 - CHECK_MARGIN)
+                     & (t * _inf_norm(d) > reach))
             unsure = (~clear).nonzero().squeeze(1)
             if unsure.numel():
                 tri = vertices.detach()[mesh.faces[chosen[unsure]]]
                 _, _, ok = kernels.triangle_intersect(o[unsure], d[unsure], tri[:, 0], tri[:, 1], tri[:, 2])
-                mask = clear.index_put((unsure,), ok)
+                clear.index_put_((unsure,), ok)
+                mask = ~miss
+                mask.index_put_((rows[unsure],), ok)
+                rejected = rows[unsure[~ok]]
         # settle_later: the caller replaces every rejected row (Mesh.intersect does), so
         # their values need not be reset here.
-        if not settle_later and not bool(mask.all()):
-            t = torch.where(mask, t, torch.full_like(t, float("inf")))
-            point = torch.where(mask.unsqueeze(-1), point, o)
-            normal = torch.where(mask.unsqueeze(-1), normal, torch.zeros_like(normal))
-            front = front & mask
-            chosen = torch.where(mask, chosen, torch.full_like(chosen, -1))
-    if every:
-        return Hit(t, point, normal, mask, front, chosen)
-    origin = rays.origin
+        removed = mask is not None and not settle_later and not bool(clear.all())
+        if removed:
+            miss = ~mask
+            t, front, chosen = t[clear], front[clear], chosen[clear]
+            if graded:
+                normal = normal[clear]
+            rows = rows[clear]
     full = lambda shape, value, dtype: torch.full(shape, value, dtype=dtype, device=origin.device)
-    # index_copy: the hits back into per-ray arrays (faster than index_put here).
-    return Hit(full((m,), float("inf"), origin.dtype).index_copy(0, rows, t),
-               origin.index_copy(0, rows, point),
-               full((m, 3), 0.0, origin.dtype).index_copy(0, rows, normal),
-               full((m,), False, torch.bool).index_copy_(0, rows, mask),
-               full((m,), False, torch.bool).index_copy_(0, rows, front),
-               full((m,), -1, torch.long).index_copy_(0, rows, chosen))
+    along = full((m,), 0.0, t.dtype).index_copy_(0, rows, t)
+    if out is not None and (graded or (torch.is_grad_enabled() and (origin.requires_grad or direction.requires_grad))):
+        out = None  # autograd does not write into given tensors
+    # The point over every ray at once (t = 0 for a miss: the ray's start, exactly).
+    point = torch.addcmul(origin, along.unsqueeze(-1), direction, **({} if out is None else {"out": out[:, 0]}))
+    if mask is None or not settle_later:
+        mask = ~miss
+    face = full((m,), -1, torch.long).index_copy_(0, rows, chosen) if removed else index.clone()
+    if graded:
+        normal = full((m, 3), 0.0, normal.dtype).index_copy_(0, rows, normal)
+    else:  # the unit normals with a zero row for the misses
+        normal = torch.index_select(mesh.padded_normals(vertices.dtype), 0, face + 1,
+                                    **({} if out is None else {"out": out[:, 1]}))
+    hit = Hit(along.masked_fill(miss, float("inf")), point, normal, mask,
+              full((m,), False, torch.bool).index_copy_(0, rows, front), face)
+    return (hit, rejected) if settle_later else hit
 
 
 # ----------------------------------------------------------------- torch search
@@ -847,9 +899,13 @@ def intersect_w_mesh(ray, triangles, backend="auto"):
     mesh = triangles if isinstance(triangles, Mesh) else _mesh_for(triangles, backend)
     # Directions are used as given (as intersect_w_triangle does): distances are in units
     # of their length, and each ray's answer is the single-triangle kernel's.
-    rays = Rays.from_odak(ray, normalize=False)
-    hit = mesh.intersect(rays, None if isinstance(triangles, Mesh) and backend == "auto" else backend)
-    return torch.stack((hit.point, hit.normal), dim=1), hit.t, hit.index, hit.mask
+    # The rows of `ray` as they are (views): Embree's query makes the copies it needs.
+    rays = Rays(ray[:, 0], ray[:, 1])
+    out = torch.empty_like(ray, dtype=torch.promote_types(ray.dtype, mesh.dtype))
+    hit = mesh._intersect(rays, None if isinstance(triangles, Mesh) and backend == "auto" else backend, out)
+    if hit.point.data_ptr() != out.data_ptr():  # gradients are needed: not written into out
+        out = torch.stack((hit.point, hit.normal), dim=1)
+    return out, hit.t, hit.index, hit.mask
 
 
 class planar_mesh:
