@@ -251,14 +251,12 @@ class Mesh:
             else:
                 index = self.embree().query(origin, direction, distances=False).to(self.device)
         if backend == "torch":
-            return _surface_hits(rays, self, vertices, index, checked=True, out=out)
-        hit, rows = _surface_hits(rays, self, vertices, index, checked=False, settle_later=True, out=out)
+            return _surface_hits(rays, self, vertices, index, out=out)
+        hit, rows, near = _surface_hits(rays, self, vertices, index, checked=False, out=out)
         if rows.numel():
             with torch.no_grad():
-                # Embree's distances for the few disputed rays (the same jittered query again).
-                _, embree_t = self.embree().query(origin[rows], direction[rows])
-                settled = _settle(self, origin[rows], direction[rows], embree_t, index[rows])
-            again = _surface_hits(rays.select(rows), self, vertices, settled, checked=True)
+                settled = _settle(self, origin[rows], direction[rows], index[rows], near)
+            again = _surface_hits(rays.select(rows), self, vertices, settled)
             names = ("t", "point", "normal", "mask", "front", "index")
             if any(getattr(hit, n).requires_grad or getattr(again, n).requires_grad for n in names):
                 hit = Hit(*(getattr(hit, n).index_put((rows,), getattr(again, n)) for n in names))
@@ -413,8 +411,9 @@ def _judge(origin, direction, vertices, faces, index):
     return hit & valid, inside & ~hit
 
 
-def _settle(mesh, origin, direction, embree_t, index):
-    """The kernel's nearest triangle for rays whose Embree candidate it rejects.
+def _settle(mesh, origin, direction, index, near):
+    """The kernel's nearest triangle for rays whose Embree candidate `index` it rejects;
+    `near` marks the candidates that the ray passes inside of but too near its start.
 
     A candidate that the ray passes inside of but too near its start is the surface the
     ray leaves: Embree is asked again from a little further on (RETRIES times, the
@@ -425,13 +424,13 @@ def _settle(mesh, origin, direction, embree_t, index):
     vertices, faces = mesh.vertices.detach().to(origin.dtype), mesh.faces
     device = origin.device
     result = torch.full((origin.shape[0],), -1, dtype=torch.long, device=device)
-    _, near = _judge(origin, direction, vertices, faces, index)
     lateral = [(~near).nonzero().squeeze(1)]
     lateral_index = [index[lateral[0]]]
     exact = []
     rows = near.nonzero().squeeze(1)
-    t = embree_t.to(torch.float64)[near.cpu()]
-    scale = origin[rows].abs().amax(-1).to("cpu", torch.float64)
+    if rows.numel():  # Embree's distances for these (the same jittered query again)
+        t = mesh.embree().query(origin[rows], direction[rows])[1].to(torch.float64)
+        scale = origin[rows].abs().amax(-1).to("cpu", torch.float64)
     ulps = RETRY_ULPS
     for attempt in range(RETRIES):
         if rows.numel() == 0:
@@ -504,8 +503,8 @@ def sphere_filtered_search(origin, direction, triangles, centre, radius, tile=1 
     for r0 in range(0, m, per):
         o, d = origin[r0:r0 + per], unit[r0:r0 + per]
         rel = centre[None] - o[:, None]  # [k, T, 3]
-        along = kernels.dot(rel, d[:, None])
-        gap = kernels.dot(rel, rel) - along * along
+        along = _dot3(rel, d[:, None])
+        gap = _dot3(rel, rel) - along * along
         near = (gap <= (radius * radius)[None]) & (along >= -radius[None])
         ray, tri = near.nonzero(as_tuple=True)
         if ray.numel():
@@ -546,24 +545,24 @@ def _inf_norm(a):
     return torch.maximum(torch.maximum(a0, a1), a2)
 
 
-def _surface_hits(rays, mesh, vertices, index, checked, settle_later=False, out=None):
-    """Differentiable hit record of each ray with its chosen face (`index`, -1: miss);
-    with `settle_later`, `(hit, rejected)`: also the rows whose candidate the kernel
-    rejected, left for the caller to settle (their values are not reset). Points and
-    normals go into `out` `[m, 2, 3]` when it is given and nothing needs gradients.
+def _surface_hits(rays, mesh, vertices, index, checked=True, out=None):
+    """Differentiable hit record of each ray with its chosen face (`index`, -1: miss).
 
     The second phase: for the chosen face alone the distance to its plane, the point,
     the unit normal (right-hand rule) and the side are recomputed in torch, so gradients
-    reach ray origins, directions and vertices at O(rays). Where the candidate comes
-    from Embree (`checked` False) the hit must be confirmed: rays clearly inside the
-    triangle and clearly in front (by CHECK_MARGIN) are, the others are judged by the
-    watertight kernel (`core.kernels.triangle_intersect`), and `mask` is false where it
-    rejects them. Values agree with `core.surfaces.hit_on_triangles` to rounding;
-    misses put no NaN into gradients. The per-face vectors come from the mesh's cache
-    unless the vertices require grad.
+    reach ray origins, directions and vertices at O(rays). Values agree with
+    `core.surfaces.hit_on_triangles` to rounding; misses put no NaN into gradients. The
+    per-face vectors come from the mesh's cache unless the vertices require grad. The
+    work is done on the hit rows alone, as `[k, 3]` tensors whose dot products are
+    taken by columns (`_dot3`), and scattered back in place. Points and normals go into
+    `out` `[m, 2, 3]` when it is given and nothing needs gradients.
 
-    The work is done on the hit rows alone, `[k, 3]` tensors whose dot products are
-    taken by columns (`_dot3`), and scattered back in place.
+    Where the candidates come from Embree (`checked` False) they must be confirmed:
+    rays clearly inside the triangle and clearly in front (by CHECK_MARGIN) are, the
+    others are judged by the watertight kernel (`core.kernels.triangle_intersect`).
+    Returns then `(hit, rejected, near)`: the rows the kernel rejects (their `mask` is
+    false, their other values are left for the caller to replace) and, for each, whether
+    the ray passes inside the candidate but too near its start (the surface it leaves).
     """
     m = len(rays)
     origin, direction = rays.origin, rays.direction
@@ -576,13 +575,11 @@ def _surface_hits(rays, mesh, vertices, index, checked, settle_later=False, out=
         v0, n, a1, a2, normal = face_table(*(vertices.index_select(0, corners[:, k]) for k in range(3)))
         scale = None
     else:
-        (v0, n, a1, a2, unit), scale = mesh.face_table(vertices.dtype)
+        (v0, n, a1, a2, _), scale = mesh.face_table(vertices.dtype)
         v0, n, a1, a2 = (x.index_select(0, chosen) for x in (v0, n, a1, a2))
     den = _dot3(n, d)
     t = kernels.safe_divide(_dot3(n, v0 - o), den)
-    front = den < 0
-    mask = None
-    rejected, removed = rows[:0], False
+    mask = ~miss
     if not checked:
         with torch.no_grad():
             if scale is None:
@@ -596,39 +593,27 @@ def _surface_hits(rays, mesh, vertices, index, checked, settle_later=False, out=
             clear = ((u >= CHECK_MARGIN) & (v >= CHECK_MARGIN) & (u + v <= 1 - CHECK_MARGIN)
                      & (t * _inf_norm(d) > reach))
             unsure = (~clear).nonzero().squeeze(1)
+            rejected, near = rows[:0], clear[:0]
             if unsure.numel():
                 tri = vertices.detach()[mesh.faces[chosen[unsure]]]
-                _, _, ok = kernels.triangle_intersect(o[unsure], d[unsure], tri[:, 0], tri[:, 1], tri[:, 2])
-                clear.index_put_((unsure,), ok)
-                mask = ~miss
+                _, bary, ok = kernels.triangle_intersect(o[unsure], d[unsure], tri[:, 0], tri[:, 1], tri[:, 2])
                 mask.index_put_((rows[unsure],), ok)
-                rejected = rows[unsure[~ok]]
-        # settle_later: the caller replaces every rejected row (Mesh.intersect does), so
-        # their values need not be reset here.
-        removed = mask is not None and not settle_later and not bool(clear.all())
-        if removed:
-            miss = ~mask
-            t, front, chosen = t[clear], front[clear], chosen[clear]
-            if graded:
-                normal = normal[clear]
-            rows = rows[clear]
+                rejected, near = rows[unsure[~ok]], (bary >= 0).all(-1)[~ok]
     full = lambda shape, value, dtype: torch.full(shape, value, dtype=dtype, device=origin.device)
     along = full((m,), 0.0, t.dtype).index_copy_(0, rows, t)
     if out is not None and (graded or (torch.is_grad_enabled() and (origin.requires_grad or direction.requires_grad))):
         out = None  # autograd does not write into given tensors
     # The point over every ray at once (t = 0 for a miss: the ray's start, exactly).
     point = torch.addcmul(origin, along.unsqueeze(-1), direction, **({} if out is None else {"out": out[:, 0]}))
-    if mask is None or not settle_later:
-        mask = ~miss
-    face = full((m,), -1, torch.long).index_copy_(0, rows, chosen) if removed else index.clone()
     if graded:
         normal = full((m, 3), 0.0, normal.dtype).index_copy_(0, rows, normal)
-    else:  # the unit normals with a zero row for the misses
-        normal = torch.index_select(mesh.padded_normals(vertices.dtype), 0, face + 1,
+    else:  # the unit normals after a zero row for the misses
+        normal = torch.index_select(mesh.padded_normals(vertices.dtype), 0, index + 1,
                                     **({} if out is None else {"out": out[:, 1]}))
-    hit = Hit(along.masked_fill(miss, float("inf")), point, normal, mask,
-              full((m,), False, torch.bool).index_copy_(0, rows, front), face)
-    return (hit, rejected) if settle_later else hit
+    far = along.masked_fill(miss, float("inf")) if along.requires_grad else along.masked_fill_(miss, float("inf"))
+    hit = Hit(far, point, normal, mask,
+              full((m,), False, torch.bool).index_copy_(0, rows, den < 0), index)
+    return hit if checked else (hit, rejected, near)
 
 
 # ----------------------------------------------------------------- torch search
