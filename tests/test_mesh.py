@@ -326,6 +326,49 @@ def test_intersect_w_mesh_odak_shapes():
     assert torch.equal(raytracing.intersect_w_mesh(rays, tri)[3], single[0])
 
 
+def test_intersect_w_mesh_same_with_and_without_gradients():
+    # Without gradients the points and normals are written straight into the [m, 2, 3]
+    # result; with them they are stacked. Both must give the same numbers.
+    v, f = icosphere(2)
+    tri = v[f]
+    o, d = random_rays(3000, 3.0, 0.8, torch.float32, seed=5)
+    rays = torch.stack((o, d), 1)
+    plain = raytracing.intersect_w_mesh(rays, tri)
+    leaf = rays.clone().requires_grad_(True)
+    graded = raytracing.intersect_w_mesh(leaf, tri)
+    for a, b in zip(plain, graded):
+        assert torch.equal(a, b.detach())
+    assert plain[0].shape == (3000, 2, 3) and bool(plain[3].any()) and not bool(plain[3].all())
+    graded[0][:, 0].sum().backward()
+    assert torch.isfinite(leaf.grad).all() and leaf.grad.abs().sum() > 0
+
+
+@pytest.mark.skipif(not embree_available(), reason="embreex is not installed")
+def test_embree_query_in_pieces_matches_one_embree_call():
+    # The query splits the rays into pieces over threads; Embree itself, asked once for
+    # all rays, is the truth.
+    from core.mesh import QUERY_CHUNK, EmbreeIndex
+    v, f = icosphere(3)
+    index = EmbreeIndex(v, f)
+    m = 3 * QUERY_CHUNK + 7
+    o, d = random_rays(m, 3.0, 1.2, torch.float32, seed=11)
+    whole = index.scene.run(o.numpy(), d.numpy(), query="INTERSECT", output=1)
+    for threads in (1, 2, 3):
+        prim, t = index.query(o, d, jitter=False, threads=threads)
+        assert prim.tolist() == whole["primID"].tolist()
+        hit = prim >= 0
+        assert torch.equal(t[hit], torch.from_numpy(whole["tfar"])[hit]) and bool(torch.isinf(t[~hit]).all())
+        assert torch.equal(index.query(o, d, jitter=False, threads=threads, distances=False), prim)
+    # Strided views of [m, 2, 3] and float64 rays give what contiguous float32 rays give.
+    rays = torch.stack((o, d), 1)
+    jittered = index.query(o, d, distances=False)
+    assert torch.equal(index.query(rays[:, 0], rays[:, 1], distances=False), jittered)
+    assert torch.equal(index.query(o.double(), d.double(), distances=False), jittered)
+    # The sideways move changes the answer only for rays within a few ulps of an edge.
+    assert float((jittered == prim).double().mean()) > 0.999
+    assert index.query(o[:0], d[:0], distances=False).shape == (0,)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_torch_backend_on_cuda_matches_cpu():
     v, f = icosphere(4)
