@@ -18,7 +18,8 @@
    `intersect_w_mesh` against Odak's per-triangle mirror (intersect_w_triangle +
    reflect on every triangle) in the same process.
 
-Times are the best of a few runs; the machine may be shared, so read the ratios.
+Times are the best of a few runs, a method and its baseline taken in turn; the machine
+may be shared, so read the ratios.
 """
 import argparse
 import json
@@ -33,7 +34,7 @@ import torch  # noqa: E402
 
 from core import Mesh, Rays, raytracing, tools  # noqa: E402
 from core.mesh import EmbreeIndex, TorchBVH, embree_available, icosphere  # noqa: E402
-from odak_blender.bench import best_time as best  # noqa: E402
+from odak_blender.bench import best_time as best, best_times  # noqa: E402
 
 
 def once(fn):
@@ -75,9 +76,10 @@ def section_render(args, report):
     loop_time = once(lambda: loop(k))[0] * count / k
     index, build = raw_embree(triangles)
     o32, d32 = rays[:, 0].contiguous().numpy(), rays[:, 1].contiguous().numpy()
-    raw = best(lambda: index.scene.run(o32, d32, output=1), 5)
     intersect_w_mesh = raytracing.intersect_w_mesh
-    ours = best(lambda: intersect_w_mesh(rays, triangles), 5)
+    # Taken in turn, 30 times each: the ratio holds on a machine whose speed drifts.
+    times = best_times({"raw": lambda: index.scene.run(o32, d32, output=1), "ours": lambda: intersect_w_mesh(rays, triangles)}, 30)
+    raw, ours = times["raw"], times["ours"]
     torch_build = once(lambda: TorchBVH(triangles))[0]
     torch_search = best(lambda: intersect_w_mesh(rays, triangles, backend="torch"), 2)
     report["render"] = dict(rays=m, triangles=count, loop_s=loop_time, loop_measured_triangles=k, embree_build_s=build,
@@ -105,11 +107,11 @@ def section_icosphere(args, report):
     rays = Rays(o, d)
     index, build = raw_embree(vertices=v, faces=f)
     o32, d32 = o.numpy(), d.numpy()
-    raw = best(lambda: index.scene.run(o32, d32, output=1), 3)
     mesh = Mesh(v, f)
     embree_build = once(mesh.embree)[0]
     with torch.no_grad():
-        ours = best(lambda: mesh.intersect(rays), 3)
+        times = best_times({"raw": lambda: index.scene.run(o32, d32, output=1), "ours": lambda: mesh.intersect(rays)}, 5)
+        raw, ours = times["raw"], times["ours"]
         bvh_build = once(mesh.bvh)[0]
         torch_search = best(lambda: mesh.intersect(rays, backend="torch"), 1)
         a = mesh.intersect(rays).index

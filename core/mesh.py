@@ -566,8 +566,8 @@ def _surface_hits(rays, mesh, vertices, index, checked=True, out=None):
     """
     m = len(rays)
     origin, direction = rays.origin, rays.direction
-    miss = index < 0
-    rows = (~miss).nonzero().squeeze(1)
+    mask = index >= 0
+    rows = mask.nonzero().squeeze(1)
     o, d, chosen = origin.index_select(0, rows), direction.index_select(0, rows), index.index_select(0, rows)
     graded = vertices.requires_grad and torch.is_grad_enabled()
     if graded:
@@ -579,7 +579,6 @@ def _surface_hits(rays, mesh, vertices, index, checked=True, out=None):
         v0, n, a1, a2 = (x.index_select(0, chosen) for x in (v0, n, a1, a2))
     den = _dot3(n, d)
     t = kernels.safe_divide(_dot3(n, v0 - o), den)
-    mask = ~miss
     if not checked:
         with torch.no_grad():
             if scale is None:
@@ -590,7 +589,7 @@ def _surface_hits(rays, mesh, vertices, index, checked=True, out=None):
             # Clearly in front: the kernel's self-hit bound, in units of t, is below
             # eps (|o| + max |v - o|) / |d|_inf <= eps (2 |o| + scale) / |d|_inf.
             reach = CHECK_MARGIN / (1 - CHECK_MARGIN) * (2 * float(o.abs().max()) + scale) if o.numel() else 0.0
-            clear = ((u >= CHECK_MARGIN) & (v >= CHECK_MARGIN) & (u + v <= 1 - CHECK_MARGIN)
+            clear = ((torch.minimum(u, v) >= CHECK_MARGIN) & (u + v <= 1 - CHECK_MARGIN)
                      & (t * _inf_norm(d) > reach))
             unsure = (~clear).nonzero().squeeze(1)
             rejected, near = rows[:0], clear[:0]
@@ -610,7 +609,7 @@ def _surface_hits(rays, mesh, vertices, index, checked=True, out=None):
     else:  # the unit normals after a zero row for the misses
         normal = torch.index_select(mesh.padded_normals(vertices.dtype), 0, index + 1,
                                     **({} if out is None else {"out": out[:, 1]}))
-    far = along.masked_fill(miss, float("inf")) if along.requires_grad else along.masked_fill_(miss, float("inf"))
+    far = full((m,), float("inf"), t.dtype).index_copy_(0, rows, t)
     hit = Hit(far, point, normal, mask,
               full((m,), False, torch.bool).index_copy_(0, rows, den < 0), index)
     return hit if checked else (hit, rejected, near)

@@ -37,6 +37,21 @@ def best_time(fn, repeats=5, min_seconds=0.05):
     return min(samples)
 
 
+def best_times(fns, repeats=20):
+    """Best wall time of one call of each function of `fns` (a dict), the calls taken in
+    turn, so that a slow spell of a shared machine falls on all of them alike: the ratio
+    of two entries is the figure to read."""
+    for fn in fns.values():
+        fn()
+    best = {name: math.inf for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            best[name] = min(best[name], time.perf_counter() - start)
+    return best
+
+
 def _ld(tensor):
     return tensor.detach().cpu().numpy().astype(LD)
 
