@@ -23,6 +23,26 @@ def dot(a, b):
     return (a * b).sum(-1)
 
 
+def dot3(a, b):
+    """`dot` over a last dimension of 3, by columns: a few times faster for long
+    `[k, 3]` tensors, whose rows are too short for a reduction to pay."""
+    a0, a1, a2 = a.unbind(-1)
+    b0, b1, b2 = b.unbind(-1)
+    return torch.addcmul(torch.addcmul(a0 * b0, a1, b1), a2, b2)
+
+
+def inf_norm(a):
+    """max(|a_x|, |a_y|, |a_z|) over a last dimension of 3, by columns."""
+    a0, a1, a2 = a.abs().unbind(-1)
+    return torch.maximum(torch.maximum(a0, a1), a2)
+
+
+def largest_finite(v):
+    """The largest |coordinate| among the rows of `v` that are finite (0.0 if none)."""
+    finite = v[torch.isfinite(v).all(-1)]
+    return float(finite.abs().max()) if finite.numel() else 0.0
+
+
 def safe_norm(v):
     """Euclidean norm over the last dimension with a finite gradient at zero."""
     sq = dot(v, v)

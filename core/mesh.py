@@ -191,23 +191,24 @@ class Mesh:
         return self._cached("rings", build)
 
     def face_table(self, dtype=None):
-        """The per-face vectors of `face_table`, each `[F, 3]`, and the largest finite
-        vertex coordinate (no gradients; built on first use)."""
+        """The per-face vectors of `face_table`, each `[F, 3]` (no gradients; built on first use)."""
         dtype = dtype or self.dtype
 
         def build():
             v = self.vertices.detach().to(dtype)
-            vectors = tuple(x.contiguous() for x in face_table(v[self.faces[:, 0]], v[self.faces[:, 1]], v[self.faces[:, 2]]))
-            finite = v[torch.isfinite(v).all(-1)]
-            return vectors, float(finite.abs().max()) if finite.numel() else 0.0
+            return tuple(x.contiguous() for x in face_table(v[self.faces[:, 0]], v[self.faces[:, 1]], v[self.faces[:, 2]]))
         return self._cached(("faces", dtype), build)
+
+    def scale(self):
+        """The largest |coordinate| of the finite vertices (built on first use)."""
+        return self._cached("scale", lambda: kernels.largest_finite(self.vertices.detach()))
 
     def padded_normals(self, dtype=None):
         """The unit face normals `[F + 1, 3]` after a zero row (for misses): row
         `index + 1` is the normal of a hit record's face."""
         dtype = dtype or self.dtype
         def build():
-            unit = self.face_table(dtype)[0][4]
+            unit = self.face_table(dtype)[4]
             return torch.cat((unit.new_zeros(1, 3), unit))
         return self._cached(("normals", dtype), build)
 
@@ -342,8 +343,7 @@ class EmbreeIndex:
 
         self.scene = _embree_scene.EmbreeScene(robust=True)
         v = vertices.detach().to("cpu", torch.float32)
-        finite = v[torch.isfinite(v).all(-1)]
-        self.scale = float(finite.abs().max()) if finite.numel() else 0.0
+        self.scale = kernels.largest_finite(v)
         if faces is None:
             soup = v.reshape(-1, 3, 3).contiguous().numpy()
             self.count = soup.shape[0]
@@ -393,10 +393,10 @@ class EmbreeIndex:
 
     def _jitter(self, o, d):
         """The query's start points `o` moved sideways (see the class notes), float32."""
-        d0, d1, d2 = d.unbind(-1)  # by columns: see _dot3
+        d0, d1, d2 = d.unbind(-1)  # by columns: see kernels.dot3
         along = (d0 * _SIDE_A[0]).add_(d1, alpha=_SIDE_A[1]).add_(d2, alpha=_SIDE_A[2]).abs_()
         side = _SIDES.index_select(0, (along < 0.75).to(torch.int32))  # faster than a broadcast where
-        shift = _inf_norm(o).clamp_(min=self.scale).mul_(JITTER)
+        shift = kernels.inf_norm(o).clamp_(min=self.scale).mul_(JITTER)
         return torch.addcmul(o, shift.unsqueeze(-1), side)
 
 
@@ -503,8 +503,8 @@ def sphere_filtered_search(origin, direction, triangles, centre, radius, tile=1 
     for r0 in range(0, m, per):
         o, d = origin[r0:r0 + per], unit[r0:r0 + per]
         rel = centre[None] - o[:, None]  # [k, T, 3]
-        along = _dot3(rel, d[:, None])
-        gap = _dot3(rel, rel) - along * along
+        along = kernels.dot3(rel, d[:, None])
+        gap = kernels.dot3(rel, rel) - along * along
         near = (gap <= (radius * radius)[None]) & (along >= -radius[None])
         ray, tri = near.nonzero(as_tuple=True)
         if ray.numel():
@@ -526,23 +526,9 @@ def face_table(v0, v1, v2):
     and v2 for a point p in the plane, and the unit normal (zero for degenerate faces)."""
     e1, e2 = v1 - v0, v2 - v0
     n = torch.linalg.cross(e1, e2)
-    nn = _dot3(n, n).unsqueeze(-1)
+    nn = kernels.dot3(n, n).unsqueeze(-1)
     inv = kernels.safe_divide(torch.ones_like(nn), nn)
     return v0, n, torch.linalg.cross(e2, n) * inv, torch.linalg.cross(n, e1) * inv, kernels.normalize(n)
-
-
-def _dot3(a, b):
-    """Dot product over a last dimension of 3, by columns (a few times faster than
-    `(a * b).sum(-1)` for long `[k, 3]` tensors, whose rows are too short to reduce)."""
-    a0, a1, a2 = a.unbind(-1)
-    b0, b1, b2 = b.unbind(-1)
-    return torch.addcmul(torch.addcmul(a0 * b0, a1, b1), a2, b2)
-
-
-def _inf_norm(a):
-    """max(|a_x|, |a_y|, |a_z|) over a last dimension of 3."""
-    a0, a1, a2 = a.abs().unbind(-1)
-    return torch.maximum(torch.maximum(a0, a1), a2)
 
 
 def _surface_hits(rays, mesh, vertices, index, checked=True, out=None):
@@ -554,7 +540,7 @@ def _surface_hits(rays, mesh, vertices, index, checked=True, out=None):
     `core.surfaces.hit_on_triangles` to rounding; misses put no NaN into gradients. The
     per-face vectors come from the mesh's cache unless the vertices require grad. The
     work is done on the hit rows alone, as `[k, 3]` tensors whose dot products are
-    taken by columns (`_dot3`), and scattered back in place. Points and normals go into
+    taken by columns (`kernels.dot3`), and scattered back in place. Points and normals go into
     `out` `[m, 2, 3]` when it is given and nothing needs gradients.
 
     Where the candidates come from Embree (`checked` False) they must be confirmed:
@@ -573,24 +559,19 @@ def _surface_hits(rays, mesh, vertices, index, checked=True, out=None):
     if graded:
         corners = mesh.faces.index_select(0, chosen)
         v0, n, a1, a2, normal = face_table(*(vertices.index_select(0, corners[:, k]) for k in range(3)))
-        scale = None
     else:
-        (v0, n, a1, a2, _), scale = mesh.face_table(vertices.dtype)
-        v0, n, a1, a2 = (x.index_select(0, chosen) for x in (v0, n, a1, a2))
-    den = _dot3(n, d)
-    t = kernels.safe_divide(_dot3(n, v0 - o), den)
+        v0, n, a1, a2 = (x.index_select(0, chosen) for x in mesh.face_table(vertices.dtype)[:4])
+    den = kernels.dot3(n, d)
+    t = kernels.safe_divide(kernels.dot3(n, v0 - o), den)
     if not checked:
         with torch.no_grad():
-            if scale is None:
-                finite = vertices.detach()[torch.isfinite(vertices.detach()).all(-1)]
-                scale = float(finite.abs().max()) if finite.numel() else 0.0
             w = torch.addcmul(o, t.unsqueeze(-1), d).sub_(v0)
-            u, v = _dot3(w, a1), _dot3(w, a2)
+            u, v = kernels.dot3(w, a1), kernels.dot3(w, a2)
             # Clearly in front: the kernel's self-hit bound, in units of t, is below
             # eps (|o| + max |v - o|) / |d|_inf <= eps (2 |o| + scale) / |d|_inf.
-            reach = CHECK_MARGIN / (1 - CHECK_MARGIN) * (2 * float(o.abs().max()) + scale) if o.numel() else 0.0
+            reach = CHECK_MARGIN / (1 - CHECK_MARGIN) * (2 * float(o.abs().max()) + mesh.scale()) if o.numel() else 0.0
             clear = ((torch.minimum(u, v) >= CHECK_MARGIN) & (u + v <= 1 - CHECK_MARGIN)
-                     & (t * _inf_norm(d) > reach))
+                     & (t * kernels.inf_norm(d) > reach))
             unsure = (~clear).nonzero().squeeze(1)
             rejected, near = rows[:0], clear[:0]
             if unsure.numel():
@@ -600,7 +581,7 @@ def _surface_hits(rays, mesh, vertices, index, checked=True, out=None):
                 rejected, near = rows[unsure[~ok]], (bary >= 0).all(-1)[~ok]
     full = lambda shape, value, dtype: torch.full(shape, value, dtype=dtype, device=origin.device)
     along = full((m,), 0.0, t.dtype).index_copy_(0, rows, t)
-    if out is not None and (graded or (torch.is_grad_enabled() and (origin.requires_grad or direction.requires_grad))):
+    if t.requires_grad:
         out = None  # autograd does not write into given tensors
     # The point over every ray at once (t = 0 for a miss: the ray's start, exactly).
     point = torch.addcmul(origin, along.unsqueeze(-1), direction, **({} if out is None else {"out": out[:, 0]}))
@@ -887,7 +868,7 @@ def intersect_w_mesh(ray, triangles, backend="auto"):
     rays = Rays(ray[:, 0], ray[:, 1])
     out = torch.empty_like(ray, dtype=torch.promote_types(ray.dtype, mesh.dtype))
     hit = mesh._intersect(rays, None if isinstance(triangles, Mesh) and backend == "auto" else backend, out)
-    if hit.point.data_ptr() != out.data_ptr():  # gradients are needed: not written into out
+    if hit.point.requires_grad:  # then it was not written into out
         out = torch.stack((hit.point, hit.normal), dim=1)
     return out, hit.t, hit.index, hit.mask
 

@@ -67,45 +67,43 @@ def diffuse_material(color=(0.8, 0.8, 0.8), name="diffuse"):
     return material
 
 
-def emission_material(color=(1.0, 1.0, 1.0), strength=1.0, name="emission"):
-    """A light-emitting surface (Emission shader) of linear RGB(A) `color` and `strength`. Returns the Material."""
+def _emission(name, kind, strength):
+    """A material whose surface is one Emission shader of `strength`: `(material, nodes, links, emission)`."""
     material, nodes, links, output = _node_tree(name)
     emission = nodes.new("ShaderNodeEmission")
-    emission.inputs["Color"].default_value = rgba(color)
     emission.inputs["Strength"].default_value = float(strength)
     links.new(emission.outputs["Emission"], output.inputs["Surface"])
-    material["odak_kind"] = "emission"
+    material["odak_kind"] = kind
+    return material, nodes, links, emission
+
+
+def emission_material(color=(1.0, 1.0, 1.0), strength=1.0, name="emission"):
+    """A light-emitting surface (Emission shader) of linear RGB(A) `color` and `strength`. Returns the Material."""
+    material, _, _, emission = _emission(name, "emission", strength)
+    emission.inputs["Color"].default_value = rgba(color)
     return material
 
 
 def attribute_emission_material(attribute, strength=1.0, name="attribute emission"):
     """An Emission shader whose colour is the geometry attribute `attribute` (e.g. the rays' `ray_color`)."""
-    material, nodes, links, output = _node_tree(name)
+    material, nodes, links, emission = _emission(name, "attribute emission", strength)
     read = nodes.new("ShaderNodeAttribute")
     read.attribute_type = "GEOMETRY"
     read.attribute_name = attribute
     read.location = (-300, 0)
-    emission = nodes.new("ShaderNodeEmission")
-    emission.inputs["Strength"].default_value = float(strength)
     links.new(read.outputs["Color"], emission.inputs["Color"])
-    links.new(emission.outputs["Emission"], output.inputs["Surface"])
-    material["odak_kind"] = "attribute emission"
     return material
 
 
 def image_emission_material(image, strength=1.0, name="image emission", interpolation="Closest"):
     """An Emission shader showing `image` (a bpy Image) through the UV map; pixels stay sharp by default."""
-    material, nodes, links, output = _node_tree(name)
+    material, nodes, links, emission = _emission(name, "image emission", strength)
     texture = nodes.new("ShaderNodeTexImage")
     texture.image = image
     texture.interpolation = interpolation
     texture.extension = "EXTEND"
     texture.location = (-300, 0)
-    emission = nodes.new("ShaderNodeEmission")
-    emission.inputs["Strength"].default_value = float(strength)
     links.new(texture.outputs["Color"], emission.inputs["Color"])
-    links.new(emission.outputs["Emission"], output.inputs["Surface"])
-    material["odak_kind"] = "image emission"
     return material
 
 
