@@ -127,7 +127,7 @@ def vendored(name):
 
 def stack(context=None):
     """The modules the operators use: torch, the core's (`scene`, `sources`, `detector`,
-    `materials`, `mesh`) and the bridge (`blender`). Raises MissingTorch."""
+    `materials`, `surfaces`) and the bridge (`blender`). Raises MissingTorch."""
     torch = import_torch(context)
     return SimpleNamespace(
         torch=torch,
@@ -135,7 +135,7 @@ def stack(context=None):
         sources=vendored("core.sources"),
         detector=vendored("core.detector"),
         materials=vendored("core.materials"),
-        mesh=vendored("core.mesh"),
+        surfaces=vendored("core.surfaces"),
         blender=vendored("odak_blender.blender"),
         materials_bridge=vendored("odak_blender.blender._materials"),
     )

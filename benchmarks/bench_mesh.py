@@ -33,7 +33,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import torch  # noqa: E402
 
 from core import Mesh, Rays, raytracing, tools  # noqa: E402
-from core.mesh import EmbreeIndex, TorchBVH, embree_available, icosphere  # noqa: E402
+from core.accel import EmbreeIndex, TorchBVH, embree_available  # noqa: E402
+from core.geometry import icosphere  # noqa: E402
 from odak_blender.bench import best_time as best, best_times  # noqa: E402
 
 
@@ -160,7 +161,7 @@ def reset_peak():
 
 
 sys.path.insert(0, sys.argv[1])
-from core.mesh import TorchBVH
+from core.accel import TorchBVH
 n, count = int(sys.argv[2]), int(sys.argv[3])
 out = dict(imported_kib=status("VmHWM"))
 g = torch.Generator().manual_seed(0)

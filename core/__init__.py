@@ -1,15 +1,12 @@
 """odak-blender's torch raytracing core. It never imports Blender.
 
 `core.raytracing` and `core.tools` carry the Odak chapter's functions under Odak's
-names; `core.Rays`, `core.Hit` and the surfaces are the structured API under them.
+names; `core.Rays`, `core.Hit`, the surfaces and the elements are the structured API under them.
 """
 from . import kernels, raytracing, tools
+from .camera import PinholeCamera
 from .ray import Hit, Rays
-from .surfaces import Plane, Sphere, Triangles
+from .surfaces import Mesh, Plane, Sphere, Surface, Triangles
 
-__all__ = ["kernels", "raytracing", "tools", "Rays", "Hit", "Sphere", "Plane", "Triangles"]
-
-from .mesh import Mesh  # noqa: E402
-from .camera import PinholeCamera  # noqa: E402
-
-__all__ += ["Mesh", "PinholeCamera"]
+__all__ = ["kernels", "raytracing", "tools", "Rays", "Hit", "Surface", "Sphere", "Plane", "Triangles", "Mesh",
+           "PinholeCamera"]

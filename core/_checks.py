@@ -69,3 +69,22 @@ def broadcast_rows(name_a, a, name_b, b):
         raise ValueError(f"{name_a} has {ma} rows and {name_b} has {mb}: expected equal counts, or one of them 1")
     m = max(ma, mb)
     return a.expand(m, *a.shape[1:]), b.expand(m, *b.shape[1:])
+
+
+def triangles(value, name="triangles"):
+    """A triangle soup as `[T, 3, 3]` from `[3, 3]` or `[T, 3, 3]`."""
+    value = as_tensor(value, name)
+    if value.ndim == 2 and tuple(value.shape) == (3, 3):
+        value = value.unsqueeze(0)
+    if value.ndim != 3 or tuple(value.shape[1:]) != (3, 3):
+        raise shape_error(name, "[3, 3] or [T, 3, 3]", value)
+    return value
+
+
+def geometry(value, name, like=None):
+    """A floating tensor for geometry given by the user: tensors keep their dtype and
+    device; Python numbers and lists become float64 (or `like`'s dtype), so that a
+    float64 trace of a scene written as numbers loses no digits. `Surface.to` casts."""
+    if isinstance(value, torch.Tensor):
+        return as_tensor(value, name)
+    return as_tensor(value, name, like, dtype=torch.float64 if like is None else like.dtype)

@@ -165,10 +165,6 @@ class PinholeCamera:
         origin = self.position.expand_as(direction)
         return Rays(origin, kernels.normalize(direction))
 
-    def odak_rays(self):
-        """The primary rays in Odak's `[H * W, 2, 3]` layout."""
-        return self.rays().to_odak()
-
     # ------------------------------------------------------------------ projection
     def project(self, points, return_depth=False):
         """Pixel coordinates `[N, 2]` (column, row; continuous, see the module notes) of

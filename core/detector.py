@@ -2,24 +2,12 @@
 import torch
 
 from . import _checks, kernels
+from .geometry import orthonormal_frame, rectangle_corners
 from .ray import Hit, Rays
+from .surfaces.base import Surface, Tessellation
 
 
-def orthonormal_frame(normal, up=None):
-    """Unit (right, up, normal) for a plane normal; `up` is a hint for the image's up direction."""
-    n = kernels.normalize(normal)
-    if up is None:
-        up = torch.tensor([0.0, 1.0, 0.0], dtype=n.dtype, device=n.device)
-        if abs(float(kernels.dot(up, n))) > 0.99:
-            up = torch.tensor([0.0, 0.0, 1.0], dtype=n.dtype, device=n.device) if abs(float(n[2])) < 0.99 else torch.tensor([1.0, 0.0, 0.0], dtype=n.dtype, device=n.device)
-    right = torch.linalg.cross(up, n)
-    if float(kernels.safe_norm(right)) == 0:
-        raise ValueError("up: expected a direction not parallel to the detector normal")
-    right = kernels.normalize(right)
-    return right, torch.linalg.cross(n, right), n
-
-
-class Detector:
+class Detector(Surface):
     """A `size = (width, height)` rectangle centred at `center`, facing along `normal`,
     with an image of `resolution = (W, H)` pixels. Row 0 is the `up` edge; columns run
     along `right = up x normal`: the image reads as seen from the side the normal
@@ -27,7 +15,7 @@ class Detector:
     """
 
     def __init__(self, center, normal, size, resolution, up=None):
-        self.center = _checks.points(center, "center")[0]
+        self.center = _checks.points(_checks.geometry(center, "center"), "center")[0]
         normal = _checks.points(normal, "normal", like=self.center)[0]
         up = None if up is None else _checks.points(up, "up", like=self.center)[0]
         self.right, self.up, self.normal = orthonormal_frame(normal, up)
@@ -45,11 +33,9 @@ class Detector:
 
     def corners(self):
         """The four corners `[4, 3]`: bottom-left, bottom-right, top-right, top-left."""
-        hw, hh = self.size[0] / 2, self.size[1] / 2
-        r, u = self.right * hw, self.up * hh
-        return torch.stack((self.center - r - u, self.center + r - u, self.center + r + u, self.center - r + u))
+        return rectangle_corners(self.center, self.normal, self.size, self.up)
 
-    def intersect(self, rays: Rays) -> Hit:
+    def intersect(self, rays: Rays, leaving=None) -> Hit:
         """Hits on the rectangle (either side)."""
         t, den = kernels.plane_intersect(rays.origin, rays.direction, self.center, self.normal)
         scale = (rays.origin - self.center).abs().amax(-1)
@@ -97,9 +83,12 @@ class Detector:
                 image = image.index_add(0, rr * width + cc, power * (wr * wc))
         return image.view(height, width)
 
-    def image(self, rays: Rays, power=None):
-        """Image `[H, W]` of the power of the rays that hit the detector (power defaults to rays.power or 1)."""
-        hit = self.intersect(rays)
-        if power is None:
-            power = rays.power if rays.power is not None else torch.ones(len(rays), dtype=rays.dtype, device=rays.device)
-        return self.splat(hit.point[hit.mask], power[hit.mask])
+    def residual(self, points, index=None):
+        return kernels.dot3(points - self.center, self.normal).abs()
+
+    def bounds(self):
+        c = self.corners()
+        return c.amin(0), c.amax(0)
+
+    def tessellate(self, detail=None):
+        return Tessellation(self.corners().detach().double().cpu(), torch.tensor([[0, 1, 2], [0, 2, 3]]), None)

@@ -264,3 +264,83 @@ def refract_spencer_murty(direction, normal, n1, n2, tolerance=1e-2, max_iterati
     out = mu.unsqueeze(-1) * d + g.unsqueeze(-1) * n
     out = torch.where(converged.unsqueeze(-1), out, torch.full_like(out, float("nan")))
     return out, iterations, converged
+
+
+def conic_roots(origin, direction, c, k):
+    """Both roots of a ray with the conic of revolution `c (x^2 + y^2 + (1 + k) z^2) = 2 z`
+    (vertex at the origin, axis z; curvature c, conic constant k), from the quadratic
+    `H t^2 - 2 G t + F = 0` with F the conic's value at the start, G and H from the
+    direction (origin and direction `[..., 3]` in the vertex frame).
+
+    Returns `(t1, t2, real, q)`: `t1 = F / q` and `t2 = q / H` with `q = G + sign(G) sqrt(G^2 - H F)`
+    (no cancellation in either; Press et al., Numerical Recipes 3rd ed., sec. 5.6). For a
+    start on the surface t1 is the start itself (~0) and t2 the other crossing. Where H = 0
+    (a flat surface, or a paraboloid and a ray along its axis) there is one root, t1, and
+    t2 is +inf. `real` is false where the line misses the conic. NaN-free gradients.
+    """
+    x, y, z = origin.unbind(-1)
+    L, M, N = direction.unbind(-1)
+    ck = c * (1.0 + k)
+    F = torch.addcmul(c * torch.addcmul(x * x, y, y), ck * z - 2.0, z)
+    G = N - torch.addcmul(c * torch.addcmul(x * L, y, M), ck * z, N)
+    H = torch.addcmul(c * torch.addcmul(L * L, M, M), ck * N, N)
+    disc = G * G - H * F
+    real = disc >= 0
+    q = G + safe_sqrt(disc).copysign(G)
+    t1 = safe_divide(F, q)
+    has_two = H != 0
+    t2 = torch.where(has_two, safe_divide(q, torch.where(has_two, H, torch.ones_like(H))), torch.full_like(q, float("inf")))
+    return t1, t2, real, q
+
+
+def conic_sag(r2, c, k):
+    """Sag z(r) = c r^2 / (1 + sqrt(1 - (1 + k) c^2 r^2)) of a conic at squared radius `r2`
+    (the square root clamped at 0 beyond the conic's rim), and dz/d(r^2) = c / (2 sqrt(.))."""
+    s = safe_sqrt(1.0 - (1.0 + k) * c * c * r2)
+    return c * r2 / (1.0 + s), safe_divide(c * torch.ones_like(s), 2.0 * s)
+
+
+def even_asphere(r2, coefficients):
+    """sum_i A_(2i+4) r^(2i+4) and its derivative with respect to r^2, by Horner's rule
+    (coefficients `[n]`: A4, A6, ...)."""
+    value = torch.zeros_like(r2)
+    slope = torch.zeros_like(r2)
+    n = coefficients.shape[0]
+    for i in range(n - 1, -1, -1):  # p(u) = sum a_i u^(i+2); p'(u) = sum (i+2) a_i u^(i+1)
+        value = (value + coefficients[i]) * r2 if i < n - 1 else coefficients[i] * r2
+        slope = slope * r2 + (i + 2) * coefficients[i] if i < n - 1 else (i + 2) * coefficients[i] * torch.ones_like(r2)
+    return value * r2, slope * r2
+
+
+def cylinder_roots(origin, direction, radius):
+    """Both roots of a ray with the cylinder x^2 + y^2 = radius^2 about z: `(t1, t2, real)`
+    with t1 <= t2 where the line meets it (stable pair as in `conic_roots`)."""
+    x, y, _ = origin.unbind(-1)
+    L, M, _ = direction.unbind(-1)
+    a = torch.addcmul(L * L, M, M)
+    b = torch.addcmul(x * L, y, M)
+    c = torch.addcmul(x * x, y, y) - radius * radius
+    disc = b * b - a * c
+    real = (disc >= 0) & (a > 0)
+    q = -(b + safe_sqrt(disc).copysign(b))
+    ta = safe_divide(q, a)
+    tb = safe_divide(c, q)
+    return torch.minimum(ta, tb), torch.maximum(ta, tb), real
+
+
+def fresnel(cos_i, cos_t, n1, n2):
+    """Unpolarized Fresnel power coefficients at a smooth interface (Born and Wolf,
+    Principles of Optics, 7th ed., sec. 1.5.3): `(R, T, Rs, Rp)` from the cosines of the
+    angles of incidence and refraction (both >= 0) and the two indices. R = (Rs + Rp) / 2
+    from the amplitude ratios r; T = (Ts + Tp) / 2 from the transmitted amplitudes t with
+    the beam's cross-section factor n2 cos_t / (n1 cos_i): the two are computed apart, so
+    that R + T = 1 is a check, not an identity. Rp = 0 at Brewster's angle."""
+    a, b = n1 * cos_i, n2 * cos_t
+    c, d = n2 * cos_i, n1 * cos_t
+    rs = safe_divide(a - b, a + b)
+    rp = safe_divide(c - d, c + d)
+    ts = safe_divide(2.0 * a, a + b)
+    tp = safe_divide(2.0 * a, c + d)
+    factor = safe_divide(b, a)
+    rs2, rp2 = rs * rs, rp * rp
+    return 0.5 * (rs2 + rp2), 0.5 * factor * (ts * ts + tp * tp), rs2, rp2

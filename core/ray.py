@@ -1,5 +1,5 @@
 """A batch of rays as a value, and the hit record that surfaces return."""
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 from typing import Optional
 
 import torch
@@ -66,12 +66,6 @@ class Rays:
         """The rays picked by a boolean mask or an index tensor, with all their fields."""
         return Rays(**{f.name: (None if getattr(self, f.name) is None else getattr(self, f.name)[index]) for f in fields(self)})
 
-    def moved(self, t, direction=None, index_of_refraction=1.0):
-        """These rays advanced by `t` `[m]` (optical path grows by `n * t` if tracked),
-        optionally with new directions."""
-        opl = None if self.opl is None else self.opl + index_of_refraction * t
-        return replace(self, origin=self.at(t), direction=self.direction if direction is None else direction, opl=opl)
-
 
 @dataclass
 class Hit:
@@ -92,6 +86,10 @@ class Hit:
 
     def __len__(self):
         return self.t.shape[0]
+
+    def select(self, index):
+        """The hits picked by a boolean mask or an index tensor."""
+        return Hit(*(getattr(self, f.name)[index] for f in fields(self)))
 
     def nearest(self, other):
         """Per ray, the nearer of two hit records (ties keep `self`)."""

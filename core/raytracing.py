@@ -6,11 +6,13 @@ Each function is a thin adapter over `core.kernels`; see SPEC.md for where this
 contract corrects Odak (propagation keeps the direction, the sphere is solved in
 closed form, a hit behind the start is no hit, refraction never loops).
 """
+import weakref
+
 import torch
 
 from . import _checks, kernels
 from .ray import Rays
-from .surfaces import Sphere  # noqa: F401  (re-exported for the structured API)
+from .surfaces import Mesh, Sphere  # noqa: F401  (Sphere re-exported for the structured API)
 from .tools import rotate_points
 
 
@@ -232,13 +234,155 @@ def reflect(input_ray, normal):
     return torch.stack((normal[:, 0], direction), dim=1)
 
 
+# Meshes: many triangles at once, with occlusion.
+
+# Acceleration structures of triangle tensors passed to intersect_w_mesh, by the
+# tensor's identity; an entry goes when its tensor is freed (the cache holds no
+# reference to the tensor itself), and is rebuilt when the tensor changes in place.
+_STRUCTURES = {}
+
+
+def _mesh_for(triangles, backend):
+    """A Mesh over a triangle tensor that reuses the structures built for that tensor."""
+    triangles = _checks.triangles(triangles)
+    mesh = Mesh(triangles, None, backend)
+    key = id(triangles)
+    entry = _STRUCTURES.get(key)
+    if entry is not None and entry[0]() is triangles:
+        mesh._accel = entry[1]
+    else:
+        try:
+            ref = weakref.ref(triangles, lambda _, key=key: _STRUCTURES.pop(key, None))
+        except TypeError:  # pragma: no cover
+            return mesh
+        _STRUCTURES[key] = (ref, mesh._accel)
+    return mesh
+
+
+def intersect_w_mesh(ray, triangles, backend="auto"):
+    """The nearest triangle in front of each ray (occlusion), differentiable.
+
+    ray `[m, 2, 3]` or `[2, 3]`; triangles `[T, 3, 3]` (or `[3, 3]`, or a `core.Mesh`).
+    `backend`: 'auto' (Embree on the CPU where installed, else the torch BVH), 'embree'
+    or 'torch'; all give the same triangles except for ties at shared edges.
+    Returns `(normal [m, 2, 3], distance [m], index [m], check [m])`: per ray the hit
+    point and the unit normal of the hit triangle (right-hand rule over its vertex
+    order, whichever side was hit), the distance along the ray (+inf for a miss), the
+    triangle's index (-1 for a miss) and the hit mask. For a miss the point is the
+    ray's start and the normal zero. Gradients reach the rays and the vertices.
+    """
+    ray = _checks.rays(ray)
+    mesh = triangles if isinstance(triangles, Mesh) else _mesh_for(triangles, backend)
+    # Directions are used as given (as intersect_w_triangle does): distances are in units
+    # of their length, and each ray's answer is the single-triangle kernel's.
+    # The rows of `ray` as they are (views): Embree's query makes the copies it needs.
+    rays = Rays(ray[:, 0], ray[:, 1])
+    out = torch.empty_like(ray, dtype=torch.promote_types(ray.dtype, mesh.dtype))
+    hit = mesh._intersect(rays, None if isinstance(triangles, Mesh) and backend == "auto" else backend, out)
+    if hit.point.requires_grad:  # then it was not written into out
+        out = torch.stack((hit.point, hit.normal), dim=1)
+    return out, hit.t, hit.index, hit.mask
+
+
+class planar_mesh:
+    """A height-field mirror of `2 * n0 * n1` triangles (Odak's `planar_mesh`).
+
+    size `[2]`: the extent in x and y; number_of_meshes `[2]`: squares per side (each
+    square is two triangles); angles `[3]` (degrees, about X then Y then Z, via
+    `rotate_points`) and offset `[3]` place the plane; heights `[n0 + 1, n1 + 1, 1]`:
+    the z of each grid point before the rotation, a trainable leaf tensor (zeros if not
+    given; a given leaf tensor is used as is, with `requires_grad` switched on). Lists
+    or tensors are accepted. Unlike Odak's version, `mirror` finds the nearest hit of
+    each ray with `intersect_w_mesh` instead of visiting every triangle.
+    """
+
+    def __init__(self, size=[1.0, 1.0], number_of_meshes=[10, 10], angles=[0.0, 0.0, 0.0], offset=[0.0, 0.0, 0.0],
+                 device=torch.device("cpu"), heights=None):
+        self.device = torch.device(device)
+        dtype = heights.dtype if isinstance(heights, torch.Tensor) and heights.is_floating_point() else torch.get_default_dtype()
+        like = torch.empty(0, dtype=dtype, device=self.device)
+        self.size = _checks.as_tensor(size, "size", like=like).to(self.device, dtype).reshape(-1)
+        if self.size.shape[0] != 2:
+            raise _checks.shape_error("size", "[2]", self.size)
+        try:
+            n = number_of_meshes.tolist() if isinstance(number_of_meshes, torch.Tensor) else list(number_of_meshes)
+            self.number_of_meshes = [int(n[0]), int(n[1])]
+            if len(n) != 2 or min(self.number_of_meshes) < 1 or any(float(a) != int(a) for a in n):
+                raise ValueError
+        except (TypeError, ValueError, IndexError):
+            raise ValueError(f"number_of_meshes: expected two positive integers, got {number_of_meshes!r}") from None
+        self.angles = _checks.as_tensor(angles, "angles", like=like).to(self.device, dtype).reshape(1, 3)
+        self.offset = _checks.as_tensor(offset, "offset", like=like).to(self.device, dtype).reshape(1, 3)
+        self.init_heights(heights)
+
+    def init_heights(self, heights=None):
+        """Set `self.heights` (zeros when None) and the grid it lives on."""
+        n0, n1 = self.number_of_meshes
+        dtype = self.size.dtype
+        if heights is None:
+            self.heights = torch.zeros((n0 + 1, n1 + 1, 1), dtype=dtype, device=self.device, requires_grad=True)
+        else:
+            heights = _checks.as_tensor(heights, "heights")
+            if tuple(heights.shape) not in ((n0 + 1, n1 + 1, 1), (n0 + 1, n1 + 1)):
+                raise _checks.shape_error("heights", f"[{n0 + 1}, {n1 + 1}, 1] (grid points, one more than number_of_meshes)", heights)
+            heights = heights.to(self.device)
+            if not heights.is_leaf:
+                heights = heights.detach().clone()
+            self.heights = heights.requires_grad_(True)
+        x = torch.linspace(-0.5, 0.5, n0 + 1, dtype=dtype, device=self.device) * self.size[0]
+        y = torch.linspace(-0.5, 0.5, n1 + 1, dtype=dtype, device=self.device) * self.size[1]
+        self.X, self.Y = torch.meshgrid(x, y, indexing="ij")
+        i, j = torch.meshgrid(torch.arange(n0, device=self.device), torch.arange(n1, device=self.device), indexing="ij")
+        i, j = i.reshape(-1), j.reshape(-1)
+        point = lambda a, b: a * (n1 + 1) + b
+        first = torch.stack((point(i + 1, j), point(i + 1, j + 1), point(i, j + 1)), 1)
+        second = torch.stack((point(i + 1, j), point(i, j + 1), point(i, j)), 1)
+        # Odak's order: all first triangles of the squares, then all second ones.
+        self.faces = torch.cat((first, second))
+
+    def save_heights(self, filename="heights.pt"):
+        """Save the heights with torch.save."""
+        torch.save(self.heights.detach().clone(), filename)
+
+    def get_vertices(self):
+        """Grid points `[(n0 + 1) * (n1 + 1), 3]`, rotated and moved (differentiable)."""
+        h = self.heights.reshape(self.X.shape)
+        points = torch.stack((self.X, self.Y, h), -1).reshape(-1, 3)
+        points, _, _, _ = rotate_points(points, angles=self.angles, offset=self.offset)
+        return points
+
+    def get_mesh(self, backend="auto"):
+        """The mirror as a `core.Mesh` over the current heights."""
+        return Mesh(self.get_vertices(), self.faces, backend)
+
+    kind = "planar mesh"
+
+    def tessellate(self, detail=None):
+        """The current mirror for drawing: `(vertices, faces, None)` (flat faces)."""
+        from .surfaces import Tessellation
+
+        with torch.no_grad():
+            return Tessellation(self.get_vertices().double().cpu(), self.faces.cpu(), None)
+
+    def get_triangles(self):
+        """Triangles `[2 * n0 * n1, 3, 3]`, rotated by `angles` and moved by `offset`; normals
+        (right-hand rule) along +z before the rotation."""
+        return self.get_vertices()[self.faces]
+
+    def mirror(self, rays, backend="auto"):
+        """Reflect rays `[m, 2, 3]` (or `[2, 3]`) off their nearest triangle.
+
+        Returns `(reflected_rays [k, 2, 3], reflected_normals [k, 2, 3])` for the k rays
+        that hit, in the rays' order: the reflected rays start at the hit points; the
+        normals are the hit points and the unit normals of the hit triangles."""
+        rays = _checks.rays(rays)
+        normal, _, _, check = intersect_w_mesh(rays, self.get_mesh(backend))
+        normal = normal[check]
+        return reflect(rays[check], normal), normal
+
+
 __all__ = [
     "create_ray", "create_ray_from_two_points", "propagate_ray", "define_sphere", "intersect_w_sphere",
     "define_plane", "center_of_triangle", "get_triangle_normal", "intersect_w_surface", "is_it_on_triangle",
-    "intersect_w_triangle", "refract", "reflect", "Rays",
+    "intersect_w_triangle", "refract", "reflect", "intersect_w_mesh", "planar_mesh", "Rays",
 ]
-
-# Meshes (issue #3): many triangles at once, with occlusion.
-from .mesh import intersect_w_mesh, planar_mesh  # noqa: E402
-
-__all__ += ["intersect_w_mesh", "planar_mesh"]

@@ -14,9 +14,12 @@ import torch
 
 from . import materials
 from .detector import Detector
-from .scene import INTERACTIONS, Element, Light, Scene
+from .interactions import INTERACTIONS
+from .elements import Element, Lens, Stop
+from .scene import Light, Scene
 from .sources import CollimatedSource, ConeSource, PointSource
-from .surfaces import Plane, Sphere
+from .geometry import prism_triangles, rectangle_triangles
+from .surfaces import Circular, Mesh, Plane, Rectangular, Sphere
 
 
 class SceneFileError(ValueError):
@@ -153,6 +156,7 @@ KINDS = {
     "choice": (lambda choices=(): "one of " + ", ".join(repr(c) for c in choices), _choice),
     "rows": (lambda size=3, integer=False, low=None: f"a non-empty list of [{', '.join(['int' if integer else 'x'] * size)}] rows", _rows),
     "string": (lambda: "a non-empty string", _string),
+    "boolean": (lambda: "true or false", lambda value: (isinstance(value, bool), value)),
 }
 
 
@@ -186,6 +190,20 @@ class _Context:
         return SceneFileError(f"{path}: {message}", self.filename, self.line_of(anchor or path))
 
 
+def _glass(reader, name, value, key):
+    """A catalogue glass by name, or an index for a number; errors name `key`."""
+    if isinstance(value, bool) or not isinstance(value, (str, int, float)):
+        raise reader.context.error(key, f"expected a glass name or an index of refraction, got {_describe(value)}")
+    if isinstance(value, str):
+        try:
+            return materials.glass(value)
+        except ValueError as error:
+            raise reader.context.error(key, str(error).replace("glass: ", "")) from None
+    if not value >= 1.0:
+        raise reader.context.error(key, f"expected an index of refraction >= 1, got {value!r}")
+    return materials.Constant(value)
+
+
 def _material(reader, interaction):
     if interaction != "refract":
         for name in ("ior", "glass"):
@@ -196,113 +214,175 @@ def _material(reader, interaction):
     if reader.has("ior") and reader.has("glass"):
         raise reader.context.error(reader.key("glass"), "give either 'ior' or 'glass', not both")
     if reader.has("glass"):
-        name = reader.get("glass", "choice", choices=tuple(sorted(materials.GLASSES)))
-        return materials.glass(name)
+        return _glass(reader, "glass", reader.get("glass", "string"), reader.key("glass"))
     return materials.Constant(reader.get("ior", "number", required=True, low=1.0))
 
 
 MATERIALS = {"glass": "refract", "mirror": "reflect", "absorber": "absorb"}
-SHAPES = ("sphere", "plane", "rectangle", "prism", "mesh", "planar_mesh")
 
 
-def rectangle_triangles(center, normal, size, up=None):
-    """Two triangles `[2, 3, 3]` for a rectangle, wound so that their normal is `normal`."""
-    from .detector import orthonormal_frame
-
-    right, upv, n = orthonormal_frame(torch.as_tensor(normal, dtype=torch.get_default_dtype()),
-                                      None if up is None else torch.as_tensor(up, dtype=torch.get_default_dtype()))
-    c = torch.as_tensor(center, dtype=torch.get_default_dtype())
-    r, u = right * size[0] / 2, upv * size[1] / 2
-    a, b, cc, d = c - r - u, c + r - u, c + r + u, c - r + u
-    return torch.stack((torch.stack((a, b, cc)), torch.stack((a, cc, d))))
+def _normal(reader, name="normal"):
+    normal = reader.get(name, "vector", required=True)
+    if not any(normal):
+        reader.fail(name, "a non-zero vector", normal)
+    return normal
 
 
-def prism_triangles(center, side, length, axis=(0.0, 1.0, 0.0), up=(0.0, 0.0, 1.0)):
-    """A closed equilateral triangular prism `[8, 3, 3]`, outward normals.
-
-    The triangle's edge is `side`, the prism runs `length` along `axis`, one apex points
-    along `up` (which must not be parallel to `axis`).
-    """
-    from .detector import orthonormal_frame
-
-    a = torch.as_tensor(axis, dtype=torch.get_default_dtype())
-    right, upv, n = orthonormal_frame(a, torch.as_tensor(up, dtype=torch.get_default_dtype()))
-    c = torch.as_tensor(center, dtype=torch.get_default_dtype())
-    radius = side / math.sqrt(3.0)
-    corners = [c + radius * (math.cos(t) * right + math.sin(t) * upv) for t in (math.pi / 2, math.pi / 2 + 2 * math.pi / 3, math.pi / 2 + 4 * math.pi / 3)]
-    half = n * length / 2
-    front = [p + half for p in corners]
-    back = [p - half for p in corners]
-    tris = [(front[0], front[1], front[2]), (back[0], back[2], back[1])]
-    for i in range(3):
-        j = (i + 1) % 3
-        tris += [(back[i], back[j], front[j]), (back[i], front[j], front[i])]
-    tris = torch.stack([torch.stack(t) for t in tris])
-    # Orient every face outward (away from the centre).
-    normals = torch.linalg.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
-    outward = ((tris.mean(1) - c) * normals).sum(-1) > 0
-    return torch.where(outward[:, None, None], tris, tris[:, [0, 2, 1]])
+def _aperture(reader):
+    """An optional clear aperture: `diameter` (and `inner_diameter`) or `size` [w, h]."""
+    diameter = reader.get("diameter", "number", low=0.0, low_open=True)
+    size = reader.get("size", "vector", size=2, low=0.0, low_open=True)
+    inner = reader.get("inner_diameter", "number", low=0.0)
+    if diameter is not None and size is not None:
+        raise reader.context.error(reader.key("size"), "give either 'diameter' or 'size', not both")
+    if diameter is not None:
+        if inner is not None and not inner < diameter:
+            raise reader.context.error(reader.key("inner_diameter"), f"expected a number below diameter = {diameter:g}, got {inner!r}")
+        return Circular(diameter / 2, (inner or 0.0) / 2)
+    if inner is not None:
+        raise reader.context.error(reader.key("inner_diameter"), "needs 'diameter' (an annulus)")
+    return None if size is None else Rectangular(*size)
 
 
-def _mesh_surface(triangles):
+def _sphere(reader):
+    return Sphere(reader.get("center", "vector", required=True), reader.get("radius", "number", required=True, low=0.0, low_open=True))
+
+
+def _plane(reader):
+    normal = _normal(reader)
+    return Plane(reader.get("point", "vector", required=True), normal, _aperture(reader), reader.get("up", "vector"))
+
+
+def _rectangle(reader):
+    normal = _normal(reader)
+    return Mesh.from_triangles(rectangle_triangles(reader.get("center", "vector", required=True), normal,
+                                                   reader.get("size", "vector", required=True, size=2, low=0.0, low_open=True),
+                                                   reader.get("up", "vector")))
+
+
+def _prism(reader):
+    return Mesh.from_triangles(prism_triangles(reader.get("center", "vector", required=True),
+                                               reader.get("side", "number", required=True, low=0.0, low_open=True),
+                                               reader.get("length", "number", required=True, low=0.0, low_open=True),
+                                               reader.get("axis", "vector", default=[0.0, 1.0, 0.0]),
+                                               reader.get("up", "vector", default=[0.0, 0.0, 1.0])))
+
+
+def _mesh(reader):
+    vertices = reader.get("vertices", "rows", required=True)
+    faces = reader.get("faces", "rows", required=True, integer=True, low=0)
+    bad = [f for f in faces if max(f) >= len(vertices)]
+    if bad:
+        reader.fail("faces", f"vertex indices below {len(vertices)} (the number of vertices)", bad[0])
+    return Mesh(vertices, faces)
+
+
+def _planar_mesh(reader):
+    from .raytracing import planar_mesh
+
+    pm = planar_mesh(size=reader.get("size", "vector", required=True, size=2, low=0.0, low_open=True),
+                     number_of_meshes=reader.get("number_of_meshes", "vector", required=True, size=2, integer=True, low=1),
+                     angles=reader.get("angles", "vector", default=[0.0, 0.0, 0.0]),
+                     offset=reader.get("offset", "vector", default=[0.0, 0.0, 0.0]))
+    return Mesh.from_triangles(pm.get_triangles().detach().double())
+
+
+def _sag_values(reader, table, key):
+    """radius, conic, aspheric of one sag surface table; errors name `key`."""
+    if not isinstance(table, dict):
+        raise reader.context.error(key, f"expected a table such as {{ radius = 50.0 }}, got {_describe(table)}")
+    unknown = sorted(set(table) - {"radius", "conic", "aspheric"})
+    if unknown:
+        raise reader.context.error(f"{key}.{unknown[0]}", "unknown key; expected radius, conic, aspheric")
+    out = {}
+    for name, default in (("radius", math.inf), ("conic", 0.0)):
+        value = table.get(name, default)
+        ok, value = (True, value) if name == "radius" and isinstance(value, float) and math.isinf(value) else _number(value)
+        if not ok:
+            raise reader.context.error(f"{key}.{name}", f"expected a number (inf or 0: flat), got {_describe(table[name])}")
+        out[name] = value
+    aspheric = table.get("aspheric", [])
+    if not isinstance(aspheric, list) or not all(_number(a)[0] for a in aspheric):
+        raise reader.context.error(f"{key}.aspheric", f"expected a list of numbers A4, A6, ..., got {_describe(aspheric)}")
+    out["aspheric"] = [float(a) for a in aspheric]
+    return out
+
+
+def _lens(reader, name, color):
+    raw = reader.table.get("surfaces")
+    reader.used.add("surfaces")
+    if not isinstance(raw, list) or len(raw) < 2:
+        if raw is None:
+            raise reader.context.error(reader.key("surfaces"), "missing (required: a list of 2 or more tables such as { radius = 50.0 })", anchor=reader.path)
+        raise reader.context.error(reader.key("surfaces"), f"expected a list of 2 or more tables such as {{ radius = 50.0 }}, got {_describe(raw)}")
+    surfaces = [_sag_values(reader, t, f"{reader.key('surfaces')}[{j}]") for j, t in enumerate(raw)]
+    gaps = len(surfaces) - 1
+    thickness = reader.table.get("thickness")
+    reader.used.add("thickness")
+    if isinstance(thickness, (int, float)) and not isinstance(thickness, bool):
+        thickness = [thickness]
+    ok = isinstance(thickness, list) and all(_number(t, 0.0)[0] for t in thickness)
+    if not ok or len(thickness) != gaps:
+        what = "missing" if thickness is None else f"got {_describe(reader.table.get('thickness'))}"
+        raise reader.context.error(reader.key("thickness"), f"expected {gaps} centre thickness(es) >= 0, one per gap between "
+                                   f"the {len(surfaces)} surfaces; {what}", anchor=reader.path if thickness is None else None)
+    glass = reader.table.get("glass")
+    reader.used.add("glass")
+    if isinstance(glass, (str, int, float)) and not isinstance(glass, bool):
+        glass = [glass]
+    if not isinstance(glass, list) or len(glass) != gaps:
+        what = "missing" if glass is None else f"got {_describe(reader.table.get('glass'))}"
+        raise reader.context.error(reader.key("glass"), f"expected {gaps} glass(es), one per gap (catalogue names or indices); {what}",
+                                   anchor=reader.path if glass is None else None)
+    glasses = [_glass(reader, "glass", g, f"{reader.key('glass')}[{j}]") for j, g in enumerate(glass)]
+    diameter = reader.get("diameter", "number", required=True, low=0.0, low_open=True)
+    position = reader.get("position", "vector", default=[0.0, 0.0, 0.0])
+    axis = reader.get("axis", "vector", default=[0.0, 0.0, 1.0])
+    if not any(axis):
+        reader.fail("axis", "a non-zero vector", axis)
+    up = reader.get("up", "vector")
     try:
-        from .mesh import Mesh
-    except ImportError:
-        Mesh = None
-    if Mesh is not None:
-        return Mesh.from_triangles(triangles) if hasattr(Mesh, "from_triangles") else Mesh(triangles)
-    from .surfaces import Triangles
+        return Lens(name, surfaces, [float(t) for t in thickness], glasses, diameter, position, axis, up, color)
+    except ValueError as error:
+        text = str(error)
+        text = text[len(name) + 2:] if text.startswith(name + ": ") else text
+        key, _, rest = text.partition(": ")
+        path = reader.key(key) if re.fullmatch(r"[a-z_]+(\[\d+\])?", key) else reader.path
+        raise reader.context.error(path, rest if path != reader.path else text) from None
 
-    return Triangles(triangles)
+
+def _stop(reader, name, color):
+    diameter = reader.get("diameter", "number", low=0.0, low_open=True)
+    size = reader.get("size", "vector", size=2, low=0.0, low_open=True)
+    if (diameter is None) == (size is None):
+        raise reader.context.error(reader.key("diameter"), "give a stop either 'diameter' or 'size' [w, h] (its opening)",
+                                   anchor=reader.path)
+    return Stop(name, reader.get("center", "vector", required=True), _normal(reader), diameter, size, reader.get("up", "vector"), color)
+
+
+# The registry of shapes: name -> reader of its keys. A reader returns a surface (the
+# element's `material` then says what happens there) or a whole element (lens, stop).
+SURFACE_SHAPES = {"sphere": _sphere, "plane": _plane, "rectangle": _rectangle, "prism": _prism, "mesh": _mesh,
+                  "planar_mesh": _planar_mesh}
+ELEMENT_SHAPES = {"lens": _lens, "stop": _stop}
+SHAPES = tuple(SURFACE_SHAPES) + tuple(ELEMENT_SHAPES)
 
 
 def _element(reader, index):
     name = reader.get("name", "string", default=f"element {index}")
+    shape = reader.get("shape", "choice", required=True, choices=SHAPES)
+    color = reader.get("color", "vector", low=0.0)
+    color = None if color is None else tuple(color)
+    if shape in ELEMENT_SHAPES:
+        element = ELEMENT_SHAPES[shape](reader, name, color)
+        reader.done()
+        return element
     material = reader.get("material", "choice", required=True, choices=tuple(MATERIALS))
     interaction = MATERIALS[material]
-    shape = reader.get("shape", "choice", required=True, choices=SHAPES)
-    if shape == "sphere":
-        surface = Sphere(reader.get("center", "vector", required=True), reader.get("radius", "number", required=True, low=0.0, low_open=True))
-    elif shape == "plane":
-        normal = reader.get("normal", "vector", required=True)
-        if not any(normal):
-            reader.fail("normal", "a non-zero vector", normal)
-        surface = Plane(reader.get("point", "vector", required=True), normal)
-    elif shape == "rectangle":
-        normal = reader.get("normal", "vector", required=True)
-        if not any(normal):
-            reader.fail("normal", "a non-zero vector", normal)
-        surface = _mesh_surface(rectangle_triangles(reader.get("center", "vector", required=True), normal,
-                                                    reader.get("size", "vector", required=True, size=2, low=0.0, low_open=True),
-                                                    reader.get("up", "vector")))
-    elif shape == "prism":
-        surface = _mesh_surface(prism_triangles(reader.get("center", "vector", required=True),
-                                                reader.get("side", "number", required=True, low=0.0, low_open=True),
-                                                reader.get("length", "number", required=True, low=0.0, low_open=True),
-                                                reader.get("axis", "vector", default=[0.0, 1.0, 0.0]),
-                                                reader.get("up", "vector", default=[0.0, 0.0, 1.0])))
-    elif shape == "mesh":
-        vertices = reader.get("vertices", "rows", required=True)
-        faces = reader.get("faces", "rows", required=True, integer=True, low=0)
-        bad = [f for f in faces if max(f) >= len(vertices)]
-        if bad:
-            reader.fail("faces", f"vertex indices below {len(vertices)} (the number of vertices)", bad[0])
-        v = torch.tensor(vertices)
-        surface = _mesh_surface(v[torch.tensor(faces)])
-    else:
-        from .raytracing import planar_mesh
-
-        pm = planar_mesh(size=reader.get("size", "vector", required=True, size=2, low=0.0, low_open=True),
-                         number_of_meshes=reader.get("number_of_meshes", "vector", required=True, size=2, integer=True, low=1),
-                         angles=reader.get("angles", "vector", default=[0.0, 0.0, 0.0]),
-                         offset=reader.get("offset", "vector", default=[0.0, 0.0, 0.0]))
-        surface = _mesh_surface(pm.get_triangles().detach())
+    surface = SURFACE_SHAPES[shape](reader)
     mat = _material(reader, interaction)
-    color = reader.get("color", "vector", low=0.0)
     reader.done()
-    element = Element(name, surface, interaction, mat, None if color is None else tuple(color))
-    element.shape = shape
-    return element
+    return Element(name, surface, interaction, mat, color)
 
 
 def _source(reader):
@@ -356,6 +436,10 @@ def parse_scene(data, filename=None, text=None):
     name = head.get("name", "string", default=os.path.splitext(os.path.basename(filename))[0] if filename else "scene")
     max_bounces = head.get("max_bounces", "integer", default=16, low=1, high=10_000)
     ambient = head.get("ambient_index", "number", default=1.0, low=0.0, low_open=True)
+    fresnel = head.get("fresnel", "boolean", default=False)
+    absorption = head.get("absorption", "boolean", default=False)
+    seed = head.get("seed", "integer", default=0, low=0)
+    unit = head.get("unit", "choice", default="mm", choices=("mm", "um", "cm", "m", "in"))
     head.done()
     for table, kind in (("source", "array"), ("element", "array"), ("light", "array")):
         if table in data and not (isinstance(data[table], list) and all(isinstance(t, dict) for t in data[table])):
@@ -388,7 +472,7 @@ def parse_scene(data, filename=None, text=None):
                       draw_rays=r.get("draw_rays", "integer", default=200, low=0), ray_radius=r.get("ray_radius", "number", default=0.01, low=0.0, low_open=True),
                       background=tuple(r.get("background", "vector", default=[0.05, 0.05, 0.05], low=0.0)))
         r.done()
-    return Scene(sources, elements, detector, camera, lights, ambient, max_bounces, name, render)
+    return Scene(sources, elements, detector, camera, lights, ambient, max_bounces, name, render, fresnel, absorption, seed, unit)
 
 
 def load_scene(filename):

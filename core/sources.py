@@ -4,7 +4,7 @@ import math
 import torch
 
 from . import _checks, kernels
-from .detector import orthonormal_frame
+from .geometry import orthonormal_frame
 from .ray import Rays
 
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
@@ -47,7 +47,7 @@ class PointSource(_Source):
     """An isotropic point source: `rays` directions over the whole sphere."""
 
     def __init__(self, position, rays=1000, wavelength=550.0, power=1.0):
-        self.position = _checks.points(position, "position")[0]
+        self.position = _checks.points(_checks.geometry(position, "position"), "position")[0]
         self._common(rays, wavelength, power)
 
     def emit(self, dtype=torch.float32, device="cpu", track_wavelength=False):
@@ -59,7 +59,7 @@ class ConeSource(_Source):
     """A point source whose rays fill a cone of `half_angle` degrees about `direction`."""
 
     def __init__(self, position, direction, half_angle=10.0, rays=1000, wavelength=550.0, power=1.0):
-        self.position = _checks.points(position, "position")[0]
+        self.position = _checks.points(_checks.geometry(position, "position"), "position")[0]
         self.direction = kernels.normalize(_checks.points(direction, "direction", like=self.position)[0])
         if not (isinstance(half_angle, (int, float)) and 0 < half_angle <= 180):
             raise ValueError(f"half_angle: expected degrees in (0, 180], got {half_angle!r}")
@@ -75,7 +75,7 @@ class CollimatedSource(_Source):
     """Parallel rays along `direction` from a grid over a `size = (width, height)` rectangle at `center`."""
 
     def __init__(self, center, direction, size=(1.0, 1.0), rays=1000, wavelength=550.0, power=1.0, up=None):
-        self.center = _checks.points(center, "center")[0]
+        self.center = _checks.points(_checks.geometry(center, "center"), "center")[0]
         self.direction = kernels.normalize(_checks.points(direction, "direction", like=self.center)[0])
         self.size = _checks.as_tensor(size, "size", like=self.center).reshape(-1)
         if self.size.shape[0] != 2 or not torch.all(self.size >= 0):

@@ -11,7 +11,8 @@ import numpy as np
 import torch
 
 from core import Mesh, Rays
-from core.mesh import EmbreeIndex, embree_available, icosphere
+from core.accel import EmbreeIndex, embree_available
+from core.geometry import icosphere
 
 from .bench import best_time
 

@@ -17,8 +17,7 @@ def build_scene(scene, result=None, resolution=None, ray_radius=None, plane_size
     counts = {"elements": 0, "lights": 0, "ray segments": 0}
     for element in scene.elements:
         material = blender.material_for_element(element)
-        options = {"size": plane_size} if type(element.surface).__name__ == "Plane" else {}
-        blender.add_surface(element.surface, name=element.name, material=material, **options)
+        blender.add_surface(element.surface, name=element.name, material=material)
         counts["elements"] += 1
     if scene.detector is not None:
         image = None if result is None or result.image is None else result.image

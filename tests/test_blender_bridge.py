@@ -61,7 +61,7 @@ def unique_edges(faces):
 # ------------------------------------------------------------------ imports and the empty file
 
 def test_core_and_package_do_not_import_bpy():
-    code = "import sys, core, odak_blender, core.mesh, core.scene; assert 'bpy' not in sys.modules, 'bpy imported'"
+    code = "import sys, core, odak_blender, core.surfaces, core.scene; assert 'bpy' not in sys.modules, 'bpy imported'"
     result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
 
@@ -259,7 +259,7 @@ def test_plane_from_the_core_plane(scene):
 
 
 def test_planar_mesh_from_its_own_triangles(scene):
-    from core.mesh import planar_mesh
+    from core.raytracing import planar_mesh
 
     heights = torch.rand(5, 4, 1, generator=torch.Generator().manual_seed(3)) * 0.1
     mirror = planar_mesh(size=[2.0, 1.5], number_of_meshes=[4, 3], angles=[10.0, -20.0, 5.0], offset=[0.1, 0.2, 3.0],

@@ -11,7 +11,7 @@ import torch
 
 from core import Mesh, PinholeCamera
 from core.camera import look_at_matrix
-from core.mesh import icosphere
+from core.geometry import icosphere
 
 
 def test_rays_are_row_major_through_pixel_centres(dtype):

@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from core import Mesh, Rays, kernels, raytracing, tools
-from core.mesh import TorchBVH, embree_available, icosphere
+from core.accel import TorchBVH, embree_available
+from core.geometry import icosphere
 
 BACKENDS = ["embree", "torch"] if embree_available() else ["torch"]
 
@@ -180,7 +181,7 @@ def test_back_faces_are_hits_and_say_so(backend, dtype):
     assert bool(((hit.normal * hit.point).sum(-1) > 0).all())  # normals still point outward
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend", [b for b in BACKENDS if b != "torch"])
 def test_backends_agree_except_ties(backend, dtype):
     v, f = icosphere(5, dtype=dtype)
     o, d = random_rays(20000, 2.5, 1.0, dtype, seed=9)
@@ -260,18 +261,24 @@ def test_gradients_match_finite_differences_and_misses_put_no_nan(backend):
         assert abs(float(numeric) - float((grad * step).sum())) < 1e-5 * max(1.0, abs(float(numeric)))
 
 
-def test_values_agree_with_hit_on_triangles():
-    """The second phase gives what core.surfaces.hit_on_triangles gives for the same choice."""
-    from core.surfaces import hit_on_triangles
-
+def test_hit_record_matches_a_float64_reference():
+    """Distances, points, normals and sides of the chosen face against numpy Moller-Trumbore."""
     v, f = icosphere(3, dtype=torch.float64)
     o, d = random_rays(3000, 3.0, 1.2, torch.float64)
+    ref_i, ref_t = reference_nearest(o.numpy(), d.numpy(), v[f].numpy())
+    tri = v[f].numpy()
     for backend in BACKENDS:
         hit = Mesh(v, f).intersect(Rays(o, d), backend=backend)
-        ref = hit_on_triangles(Rays(o, d), v[f], hit.index)
-        assert torch.equal(ref.mask, hit.mask) and torch.equal(ref.front, hit.front)
-        assert torch.allclose(ref.t[hit.mask], hit.t[hit.mask], rtol=1e-13)
-        assert torch.allclose(ref.point, hit.point, atol=1e-13) and torch.allclose(ref.normal, hit.normal, atol=1e-13)
+        same = hit.index.numpy() == ref_i
+        assert same.mean() >= 0.999 and np.array_equal(hit.mask.numpy(), ref_i >= 0)
+        m = hit.mask.numpy()
+        assert np.allclose(hit.t.numpy()[m], ref_t[m], rtol=1e-12)
+        assert np.allclose(hit.point.numpy()[m], o.numpy()[m] + ref_t[m, None] * d.numpy()[m], atol=1e-12)
+        k = hit.index.numpy()[m & same]
+        n = np.cross(tri[k, 1] - tri[k, 0], tri[k, 2] - tri[k, 0])
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        assert np.allclose(hit.normal.numpy()[m & same], n, atol=1e-12)
+        assert np.array_equal(hit.front.numpy()[m & same], (n * d.numpy()[m & same]).sum(1) < 0)
 
 
 def test_float32_rays_on_a_float64_mesh_promote():
@@ -347,7 +354,7 @@ def test_intersect_w_mesh_same_with_and_without_gradients():
 def test_embree_query_in_pieces_matches_one_embree_call():
     # The query splits the rays into pieces over threads; Embree itself, asked once for
     # all rays, is the truth.
-    from core.mesh import QUERY_CHUNK, EmbreeIndex
+    from core.accel.embree import QUERY_CHUNK, EmbreeIndex
     v, f = icosphere(3)
     index = EmbreeIndex(v, f)
     m = 3 * QUERY_CHUNK + 7

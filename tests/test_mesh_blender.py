@@ -16,7 +16,7 @@ from mathutils import Vector  # noqa: E402
 from mathutils.bvhtree import BVHTree  # noqa: E402
 
 from core import Mesh, Rays, kernels, raytracing, tools  # noqa: E402
-from core.mesh import embree_available  # noqa: E402
+from core.accel import embree_available  # noqa: E402
 
 BACKENDS = ["embree", "torch"] if embree_available() else ["torch"]
 

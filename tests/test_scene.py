@@ -8,7 +8,7 @@ from core import materials
 from core.detector import Detector
 from core.ray import Rays
 from core.scene import Element, Scene, trace
-from core.scene_file import prism_triangles, rectangle_triangles
+from core.geometry import prism_triangles, rectangle_triangles
 from core.sources import CollimatedSource, ConeSource, PointSource, cap_directions
 from core.surfaces import Plane, Sphere, Triangles
 

@@ -51,7 +51,7 @@ def test_the_good_file_loads(tmp_path):
     scene = load_scene(write(tmp_path, GOOD))
     assert scene.name == "test" and scene.max_bounces == 8
     assert [e.name for e in scene.elements] == ["ball", "mirror"]
-    assert scene.elements[0].material.n == 1.5 and scene.elements[1].interaction == "reflect"
+    assert scene.elements[0].material.n == 1.5 and scene.elements[1].kind == "reflect"
     assert scene.detector.resolution == (16, 16)
 
 

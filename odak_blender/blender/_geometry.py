@@ -202,7 +202,7 @@ def _spheres(sphere):
 
 def sphere_geometry(sphere, subdivisions=3):
     """Vertices `[m V, 3]`, faces `[m F, 3]` and outward normals of m spheres' icospheres (float64 torch)."""
-    from core.mesh import icosphere
+    from core.geometry import icosphere
 
     center, radius = _spheres(sphere)
     unit, faces = icosphere(subdivisions, dtype=torch.float64)
@@ -226,15 +226,12 @@ def add_sphere(sphere, name="sphere", material=None, subdivisions=3, collection=
 def rectangle(center, normal, size, up=None):
     """Corners `[4, 3]` (float64 torch; counter-clockwise seen from the normal's side) of a
     `size = (width, height)` rectangle, framed as the core's detector is (right = up x normal)."""
-    from core.detector import orthonormal_frame
+    from core.geometry import rectangle_corners
 
     center = torch.as_tensor(array(center, "point", (3,), np.float64))
     normal = torch.as_tensor(array(normal, "normal", (3,), np.float64))
     up = None if up is None else torch.as_tensor(array(up, "up", (3,), np.float64))
-    size = np.broadcast_to(np.asarray(size, dtype=np.float64), (2,))
-    right, up, _ = orthonormal_frame(normal, up)
-    r, u = right * (size[0] / 2), up * (size[1] / 2)
-    return torch.stack((center - r - u, center + r - u, center + r + u, center - r + u))
+    return rectangle_corners(center, normal, torch.as_tensor(np.broadcast_to(np.asarray(size, dtype=np.float64), (2,)).copy()), up)
 
 
 def quad_mesh(name, corners, uv=False):
@@ -287,15 +284,14 @@ def add_planar_mesh(surface, name="planar mesh", material=None, collection=None)
     return obj
 
 
-def add_triangles(surface, name="triangles", material=None, collection=None):
-    """A `core.Triangles` (or any object with `triangles` `[T, 3, 3]`) as a mesh of T faces."""
-    obj = add_mesh(surface.triangles, name=name, material=material, weld=True, collection=collection)
+def add_tessellated(surface, name="surface", material=None, collection=None, detail=None):
+    """Any core surface (anything with `tessellate(detail) -> (vertices, faces, normals)`)
+    as a mesh object: smooth shading from its normals where it gives them (curved
+    surfaces), flat faces otherwise. `obj['odak_kind']` is the surface's `kind`."""
+    vertices, faces, normals = surface.tessellate(detail)
+    obj = add_mesh(vertices, faces, name=name, material=material, normals=normals, collection=collection)
+    obj["odak_kind"] = getattr(surface, "kind", type(surface).__name__.lower())
     return obj
-
-
-def add_core_mesh(surface, name="mesh", material=None, collection=None):
-    """A core mesh surface (`vertices` `[V, 3]` and `faces` `[F, 3]`) as a Blender mesh."""
-    return add_mesh(surface.vertices, surface.faces, name=name, material=material, collection=collection)
 
 
 # --- points --------------------------------------------------------------------------------
@@ -444,13 +440,8 @@ def triangles_from_object(obj, dtype=torch.float32, depsgraph=None):
 
 
 def core_mesh_from_object(obj, dtype=torch.float32, depsgraph=None):
-    """The object as a core mesh surface (`core.mesh.Mesh(vertices, faces)` when the core
-    has it, else `core.Triangles`)."""
-    vertices, faces = mesh_from_object(obj, dtype, depsgraph)
-    try:
-        from core.mesh import Mesh
-    except ImportError:
-        from core.surfaces import Triangles
+    """The object as a `core.Mesh(vertices, faces)` surface (world space, modifiers applied)."""
+    from core.surfaces import Mesh
 
-        return Triangles(vertices[faces])
+    vertices, faces = mesh_from_object(obj, dtype, depsgraph)
     return Mesh(vertices, faces)

@@ -113,9 +113,9 @@ def material_for_element(element, name=None):
     tints the glass or mirror and colours the diffuse surface."""
     name = name or f"{element.name} material"
     color = getattr(element, "color", None)
-    if element.interaction == "refract":
+    if element.kind == "refract":
         return glass_material(element.material, name=name, **({} if color is None else {"color": color}))
-    if element.interaction == "reflect":
+    if element.kind == "reflect":
         return mirror_material(name=name, **({} if color is None else {"color": color}))
     return diffuse_material((0.05, 0.05, 0.05) if color is None else color, name=name)
 

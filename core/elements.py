@@ -1,0 +1,388 @@
+"""Optical elements: what the tracer traces against.
+
+An element has a name, `register(media)` (it adds the materials it needs to the trace's
+table of media), `intersect(rays, leaving) -> Hit` (the nearest hit on any of its
+surfaces; `hit.index` names the surface), `interact(bounce, rows, hit)` (what becomes of
+the rays that hit it), `residual(points, index)`, `surfaces()` (name, surface pairs, for
+drawing) and `to(dtype, device)`.
+
+- `Element`: one surface and one interaction (a glass ball, a mirror, an absorber, the
+  detector); a refracting element has its material inside, the ambient medium outside.
+- `Lens`: a solid of sag surfaces along one axis with glasses between them and an edge:
+  a singlet, a cemented doublet or triplet. Rays that enter through its first surface are
+  traced through the rest in order (the element knows its surface order); the others,
+  and rays that reflect inside, go surface by surface through the tracer.
+- `Stop`: a plane that absorbs everything outside its opening.
+"""
+import copy
+import math
+
+import torch
+
+from . import _checks, kernels, materials
+from .interactions import INTERACTIONS, Absorb, refract_rows
+from .surfaces import Circular, Plane, Rectangular
+from .surfaces.cylinder import Cylinder
+from .surfaces.sag import Sag
+
+D_LINE = 587.5618  # nm, the helium d line where catalogues quote n_d
+
+
+class Element:
+    """One surface and what happens there: `interaction` 'refract' (needs `material`: an
+    index or a `core.materials` glass), 'reflect', 'absorb' or 'detect' (or an interaction
+    object from `core.interactions`). `color`: linear RGB for the Blender render only."""
+
+    def __init__(self, name, surface, interaction, material=None, color=None):
+        self.name, self.surface, self.color = name, surface, color
+        if isinstance(interaction, str):
+            if interaction not in INTERACTIONS:
+                raise ValueError(f"{name}: interaction: expected one of {', '.join(INTERACTIONS)}, got {interaction!r}")
+            if interaction == "refract":
+                if material is None:
+                    raise ValueError(f"{name}: a refracting element needs a material (an index of refraction or a glass)")
+                if isinstance(material, (int, float)):
+                    material = materials.Constant(material)
+                interaction = INTERACTIONS[interaction](material)
+            elif interaction == "detect":
+                interaction = INTERACTIONS[interaction](surface)
+            else:
+                interaction = INTERACTIONS[interaction]()
+        self.interaction = interaction
+        self.material = getattr(interaction, "material", material)
+
+    @property
+    def kind(self):
+        return self.interaction.kind
+
+    def register(self, media):
+        self.interaction.register(media)
+
+    def intersect(self, rays, leaving=None):
+        return self.surface.intersect(rays, leaving)
+
+    def interact(self, bounce, rows, hit):
+        self.interaction.apply(bounce, rows, hit)
+
+    def residual(self, points, index):
+        return self.surface.residual(points, index)
+
+    def surfaces(self):
+        return [(self.name, self.surface)]
+
+    def to(self, dtype=None, device=None):
+        out = copy.copy(self)
+        out.surface = self.surface.to(dtype, device)
+        if hasattr(self.interaction, "detector"):
+            out.interaction = copy.copy(self.interaction)
+            out.interaction.detector = out.surface
+        return out
+
+    def __repr__(self):
+        return f"Element({self.name!r}, {type(self.surface).__name__}, {self.kind})"
+
+
+class Stop(Element):
+    """An aperture stop: the plane through `center` with `normal`, absorbing every ray
+    outside its opening (a circle of `diameter`, or a `size = (w, h)` rectangle)."""
+
+    def __init__(self, name, center, normal, diameter=None, size=None, up=None, color=None):
+        if (diameter is None) == (size is None):
+            raise ValueError(f"{name}: give a stop either 'diameter' or 'size', not {'both' if diameter else 'neither'}")
+        opening = Circular(diameter / 2, outside=True) if diameter is not None else Rectangular(*size, outside=True)
+        super().__init__(name, Plane(center, normal, aperture=opening, up=up), Absorb(), color=color)
+        self.opening = opening
+
+
+class Lens(Element):
+    """A lens element: sag surfaces along one axis, with the glass between each pair.
+
+    surfaces: a list of `Sag` (any position: they are placed here) or of dicts with
+    `radius` (signed, inf or 0 flat), `conic` (default 0) and `aspheric` (A4, A6, ...).
+    thickness: the centre thicknesses between consecutive surfaces (one fewer than the
+    surfaces). glass: one material per gap (a `core.materials` glass, a name of the
+    catalogue, or an index). diameter: the clear diameter of every surface and the edge
+    cylinder's. position: the vertex of the first surface; axis: the direction light
+    travels. Hit indices: surface j is j, the edge is len(surfaces).
+    """
+
+    kind = "refract"
+
+    def __init__(self, name, surfaces, thickness, glass, diameter, position=(0.0, 0.0, 0.0), axis=(0.0, 0.0, 1.0),
+                 up=None, color=None):
+        self.name, self.color = name, color
+        if len(surfaces) < 2:
+            raise ValueError(f"{name}: surfaces: expected at least 2 surfaces, got {len(surfaces)}")
+        thickness = [thickness] if isinstance(thickness, (int, float)) else list(thickness)
+        if len(thickness) != len(surfaces) - 1:
+            raise ValueError(f"{name}: thickness: expected {len(surfaces) - 1} centre thicknesses (one per gap "
+                             f"between {len(surfaces)} surfaces), got {len(thickness)}")
+        glass = [glass] if isinstance(glass, (str, int, float)) or hasattr(glass, "dispersive") else list(glass)
+        if len(glass) != len(surfaces) - 1:
+            raise ValueError(f"{name}: glass: expected {len(surfaces) - 1} glasses (one per gap), got {len(glass)}")
+        self.glasses = [materials.glass(g) if isinstance(g, str) else (materials.Constant(g) if isinstance(g, (int, float)) else g)
+                        for g in glass]
+        diameter = float(diameter)
+        if not diameter > 0:
+            raise ValueError(f"{name}: diameter: expected a number > 0, got {diameter}")
+        self.diameter = diameter
+        position = _checks.points(_checks.geometry(position, "position"), "position")[0]
+        axis = kernels.normalize(_checks.points(axis, "axis", like=position)[0])
+        self.position, self.axis = position, axis
+        self.thickness = [_checks.as_tensor(t, "thickness", like=position).reshape(()) for t in thickness]
+        if any(not bool(t >= 0) for t in self.thickness):
+            raise ValueError(f"{name}: thickness: expected numbers >= 0, got {[float(t) for t in self.thickness]}")
+        R = diameter / 2
+        built, z = [], torch.zeros((), dtype=position.dtype, device=position.device)
+        for j, s in enumerate(surfaces):
+            if j:
+                z = z + self.thickness[j - 1]
+            try:
+                if isinstance(s, Sag):
+                    s = {"radius": 1.0 / s.curvature if float(s.curvature) else math.inf, "conic": s.conic, "aspheric": s.aspheric}
+                unknown = set(s) - {"radius", "conic", "aspheric"}
+                if unknown:
+                    raise ValueError(f"unknown key {sorted(unknown)[0]!r}; expected radius, conic, aspheric")
+                sag = Sag(s.get("radius", math.inf), s.get("conic", 0.0), s.get("aspheric", ()), position + z * axis,
+                          axis, Circular(R), up)
+            except ValueError as error:
+                raise ValueError(f"{name}: surfaces[{j}]: {error}") from None
+            built.append(sag)
+        self.lens_surfaces = built
+        self.vertex_z = [0.0] + [float(sum(float(t) for t in self.thickness[:j])) for j in range(1, len(built))]
+        self._check_no_crossing()
+        rim = [vz + float(s.sag(torch.tensor(R * R, dtype=torch.float64))[0]) for vz, s in zip(self.vertex_z, built)]
+        self.edge = Cylinder(R, min(rim), max(rim), position, axis, up)
+        self.media = None
+
+    def __repr__(self):
+        return f"Lens({self.name!r}, {len(self.lens_surfaces)} surfaces, {[g.name for g in self.glasses]}, diameter={self.diameter:g})"
+
+    def _check_no_crossing(self):
+        """Consecutive surfaces may touch but never cross inside the diameter."""
+        r = torch.linspace(0.0, self.diameter / 2, 1025, dtype=torch.float64)
+        with torch.no_grad():
+            z = [vz + s.to(torch.float64, "cpu").sag(r * r)[0] for vz, s in zip(self.vertex_z, self.lens_surfaces)]
+        for j in range(len(z) - 1):
+            gap = z[j + 1] - z[j]
+            bad = gap < -1e-9 * (1.0 + self.diameter)
+            if bool(bad.any()):
+                at = float(r[bad.nonzero()[0, 0]])
+                raise ValueError(f"{self.name}: thickness: surfaces[{j}] and surfaces[{j + 1}] cross inside the diameter "
+                                 f"(at r = {at:.6g} the gap is {float(gap[bad][0]):.6g}; thickness[{j}] is too small)")
+
+    # ---------------------------------------------------------------- the interface
+    def register(self, media):
+        self.media = [0] + [media.add(g) for g in self.glasses] + [0]
+
+    def surfaces(self):
+        return [(f"{self.name} surface {j}", s) for j, s in enumerate(self.lens_surfaces)] + [(f"{self.name} edge", self.edge)]
+
+    @property
+    def material(self):
+        return self.glasses[0]
+
+    def to(self, dtype=None, device=None):
+        out = copy.copy(self)
+        out.lens_surfaces = [s.to(dtype, device) for s in self.lens_surfaces]
+        out.edge = self.edge.to(dtype, device)
+        out.position = self.position.to(device=device, dtype=dtype)
+        out.axis = self.axis.to(device=device, dtype=dtype)
+        return out
+
+    def _local(self, origin, direction):
+        first = self.lens_surfaces[0]
+        o, d = first.to_local(origin, direction)
+        return o, d
+
+    def intersect(self, rays, leaving=None):
+        o, d = self._local(rays.origin, rays.direction)
+        scale = kernels.inf_norm(rays.origin)
+        best_t = torch.full((len(rays),), float("inf"), dtype=o.dtype, device=o.device)
+        best_j = torch.full((len(rays),), -1, dtype=torch.long, device=o.device)
+        N = len(self.lens_surfaces)
+        for j, (vz, s) in enumerate(zip(self.vertex_z, self.lens_surfaces)):
+            shifted = o - o.new_tensor([0.0, 0.0, vz])
+            t, ok = s.local_intersect(shifted, d, None if leaving is None else leaving == j, scale)
+            closer = ok & (t < best_t)
+            best_t, best_j = torch.where(closer, t, best_t), torch.where(closer, j, best_j)
+        t, ok = self.edge.local_intersect(o, d, None if leaving is None else leaving == N)
+        closer = ok & (t < best_t)
+        best_t, best_j = torch.where(closer, t, best_t), torch.where(closer, N, best_j)
+        mask = best_j >= 0
+        t = torch.where(mask, best_t, torch.zeros_like(best_t))
+        p = torch.addcmul(o, t.unsqueeze(-1), d)
+        normal = self._local_normal(p, best_j)
+        from .surfaces.base import make_hit
+        return make_hit(rays, t, mask, self.lens_surfaces[0].to_world(normal), best_j)
+
+    def _local_normal(self, p, j):
+        """Unit normals (lens frame) at local points on surface j (the edge: outward)."""
+        N = len(self.lens_surfaces)
+        normal = torch.zeros_like(p)
+        for k, (vz, s) in enumerate(zip(self.vertex_z, self.lens_surfaces)):
+            here = j == k
+            if bool(here.any()):
+                normal = torch.where(here.unsqueeze(-1), s.local_normal(p - p.new_tensor([0.0, 0.0, vz])), normal)
+        edge = j == N
+        if bool(edge.any()):
+            radial = torch.stack((p[:, 0], p[:, 1], torch.zeros_like(p[:, 0])), -1) / self.edge.radius
+            normal = torch.where(edge.unsqueeze(-1), radial, normal)
+        return normal
+
+    def residual(self, points, index):
+        out = torch.zeros(points.shape[0], dtype=points.dtype, device=points.device)
+        for j, s in enumerate(self.lens_surfaces):
+            here = index == j
+            if bool(here.any()):
+                out = torch.where(here, s.residual(points), out)
+        edge = index == len(self.lens_surfaces)
+        if bool(edge.any()):
+            out = torch.where(edge, self.edge.residual(points), out)
+        return out
+
+    def interact(self, bounce, rows, hit):
+        """Edge hits are absorbed; a surface hit refracts from the ray's medium into the
+        medium on the other side (forward: the gap after it). Rays entering through the
+        first surface then go on through the others here, in order, while each next hit
+        lies inside the aperture and no reflection turns them (see `_onward`)."""
+        N = len(self.lens_surfaces)
+        edge = hit.index == N
+        if bool(edge.any()):
+            bounce.stop(rows[edge], "absorbed")
+        on = ~edge
+        if not bool(on.any()):
+            return
+        if not bool(on.all()):
+            rows, hit = rows[on], hit.select(on)
+        j = hit.index
+        media = torch.tensor(self.media, device=j.device)
+        forward = hit.front
+        into = torch.where(forward, media[j + 1], media[j])
+        direction, reflected = refract_rows(bounce, rows, hit.normal, bounce.index(rows), bounce.index(rows, into))
+        medium = torch.where(reflected, bounce.medium.index_select(0, rows), into)
+        bounce.set(rows, direction=direction, medium=medium, leaving=j)
+        go = forward & ~reflected & (j == 0)
+        if N > 1 and bool(go.any()):
+            self._onward(bounce, rows[go], hit.point[go], direction[go])
+
+    def _onward(self, bounce, rows, point, direction):
+        """Sequential tracing from surface 0 (rays just refracted forward into gap 1).
+
+        At each step the ray, on surface j inside the aperture, is checked not to meet
+        surface j again (the other root of its quadric, or the asphere's search), then
+        meets surface j + 1: inside the aperture, the segment stays inside the edge
+        cylinder (both ends are within it, and it is convex), so that hit is the nearest.
+        Rays that fail a check, reflect (total internal or Fresnel) or miss are left where
+        they are, in the state written so far, for the tracer's next bounce."""
+        N = len(self.lens_surfaces)
+        first = self.lens_surfaces[0]
+        o, d = first.to_local(point, direction)
+        media = self.media
+        tracer = bounce.tracer
+        for j in range(N):
+            s = self.lens_surfaces[j]
+            vz = o.new_tensor([0.0, 0.0, self.vertex_z[j]])
+            on_j = o - vz
+            # 1. Not again on surface j.
+            if s.aspheric_terms:
+                t_again, again = s.local_intersect(on_j, d, torch.ones_like(rows, dtype=torch.bool))
+            else:
+                _, t_again, real, _ = kernels.conic_roots(on_j, d, s.curvature, s.conic)
+                p_again = torch.addcmul(on_j, t_again.unsqueeze(-1), d)
+                again = real & torch.isfinite(t_again) & (t_again > 0) & (1.0 - s.curvature * (1.0 + s.conic) * p_again[:, 2] >= 0)
+                again = again & s.aperture.contains(p_again[:, 0], p_again[:, 1])
+            tracer.note_residual(s.local_residual(on_j))
+            if j == N - 1:
+                self._certify_exit(bounce, rows[~again], o[~again], d[~again])
+                return
+            keep = ~again
+            if not bool(keep.all()):
+                rows, o, d = rows[keep], o[keep], d[keep]
+                on_j = on_j[keep]
+            if rows.numel() == 0:
+                return
+            # 2. The next surface.
+            nxt = self.lens_surfaces[j + 1]
+            vz1 = o.new_tensor([0.0, 0.0, self.vertex_z[j + 1]])
+            t, ok = nxt.local_intersect(o - vz1, d)
+            if not bool(ok.all()):
+                rows, o, d, t = rows[ok], o[ok], d[ok], t[ok]
+            if rows.numel() == 0:
+                return
+            start_world = bounce.origin.index_select(0, rows) if tracer.keeps_paths else None
+            o = torch.addcmul(o, t.unsqueeze(-1), d)
+            tracer.travel(bounce, rows, t)
+            p_world = first.position + first.to_world(o)
+            if start_world is not None:
+                tracer.draw(bounce, rows, start_world, p_world)
+            # 3. Refract at surface j + 1 into the gap after it.
+            n_local = nxt.local_normal(o - vz1)
+            normal = first.to_world(n_local)
+            into = torch.full_like(rows, media[j + 2])
+            world_d, reflected = refract_rows(bounce, rows, normal, bounce.index(rows), bounce.index(rows, into))
+            medium = torch.where(reflected, bounce.medium.index_select(0, rows), into)
+            bounce.set(rows, origin=p_world, direction=world_d, medium=medium,
+                       leaving=torch.full_like(rows, j + 1))
+            go = ~reflected
+            if not bool(go.all()):
+                rows, o, world_d = rows[go], o[go], world_d[go]
+            if rows.numel() == 0:
+                return
+            d = first.vector_to_local(world_d)
+
+    def _certify_exit(self, bounce, rows, o, d):
+        """Rays leaving the last surface forward that cannot meet this lens again on their
+        way out: inside the edge cylinder until they pass the lens's last z (r^2 is convex
+        along a line), and not again on the last surface (checked by the caller)."""
+        if rows.numel() == 0:
+            return
+        z_max = max(vz + s._bracket_slab()[1] for vz, s in zip(self.vertex_z, self.lens_surfaces))
+        R = self.diameter / 2
+        dz = d[:, 2]
+        t_out = (z_max - o[:, 2]) / torch.where(dz > 0, dz, torch.ones_like(dz))
+        p = torch.addcmul(o, t_out.clamp(min=0).unsqueeze(-1), d)
+        safe = (dz > 0) & (torch.addcmul(p[:, 0] * p[:, 0], p[:, 1], p[:, 1]) <= R * R)
+        bounce.skip(rows[safe])
+
+
+def paraxial(lens, wavelength=D_LINE):
+    """First-order properties of a lens element from a paraxial (y, nu) ray trace in
+    float64 (Smith, Modern Optical Engineering, 4th ed., ch. 3), in air (index 1) on both
+    sides: a dict with `efl` (effective focal length), `bfl` (back focal distance: last
+    vertex to the rear focus), `ffl` (front focal distance: first vertex to the front
+    focus, negative when the focus lies before it), `f_number` (efl / diameter) and the
+    principal planes' distances from the first and last vertices, `front_principal` and
+    `rear_principal`. Differentiable with respect to radii and thicknesses.
+    """
+    surfaces = lens.lens_surfaces
+    n = [1.0] + [float(g.index(torch.tensor(wavelength, dtype=torch.float64))) if getattr(g, "dispersive", False)
+                 else float(g.index()) for g in lens.glasses] + [1.0]
+    thickness = [t.to(torch.float64) for t in lens.thickness]
+
+    def trace(order, ts):
+        y, nu = torch.ones((), dtype=torch.float64), torch.zeros((), dtype=torch.float64)
+        y0 = y
+        for k, (j, c) in enumerate(order):
+            nu = nu - y * c * (n[j + 1] - n[j])
+            if k < len(order) - 1:
+                y = y + ts[k] * nu / n[j + 1]
+        return y0, y, nu
+
+    forward = [(j, s.curvature.to(torch.float64)) for j, s in enumerate(surfaces)]
+    y0, y, nu = trace(forward, thickness)
+    power = -nu / y0
+    efl = 1.0 / power
+    bfl = -y / nu
+    # Backward: the lens reversed (surfaces in reverse order, curvatures negated, media reversed).
+    n_rev = n[::-1]
+    yb, nub = torch.ones((), dtype=torch.float64), torch.zeros((), dtype=torch.float64)
+    rev = list(reversed(range(len(surfaces))))
+    for k, j in enumerate(rev):
+        c = -surfaces[j].curvature.to(torch.float64)
+        nub = nub - yb * c * (n_rev[k + 1] - n_rev[k])
+        if k < len(rev) - 1:
+            yb = yb + thickness[j - 1] * nub / n_rev[k + 1]
+    ffl = yb / nub  # distance from the first vertex, along +axis (negative: in front)
+    return {"efl": efl, "bfl": bfl, "ffl": ffl, "f_number": efl / lens.diameter,
+            "rear_principal": bfl - efl, "front_principal": ffl + efl, "wavelength": wavelength}

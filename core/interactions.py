@@ -1,0 +1,96 @@
+"""What happens where a ray meets an element: small interaction objects.
+
+Each has a `kind` ('refract', 'reflect', 'absorb', 'detect') and `apply(bounce, rows)`,
+which reads the rays and hits of `rows` (indices into the bounce's rays) and writes what
+becomes of them into the bounce (`core.tracer.Bounce`): new directions, media, whether
+they go on, and the power they leave with the tracer's accounts. The trace loop knows
+only this interface.
+"""
+import torch
+
+from . import kernels
+
+
+def refract_rows(bounce, rows, normal, n_from, n_to):
+    """Snell's law at `rows` (unit normals `[k, 3]` of either orientation) from index
+    `n_from` into `n_to` `[k]`, with total internal reflection and, when the scene asks for
+    it, Fresnel reflection chosen by Russian roulette (a fixed seed per trace): returns
+    `(direction [k, 3], reflected [k] bool)`. Power is unchanged either way: a ray is
+    reflected with probability R, so the expected power splits as R and T = 1 - R."""
+    d = bounce.direction.index_select(0, rows)
+    out, tir = kernels.refract_direction(d, normal, n_from, n_to)
+    reflected = tir
+    if bounce.tracer.fresnel:
+        cos_i = kernels.dot3(d, normal).abs()
+        cos_t = kernels.dot3(torch.nan_to_num(out), normal).abs()
+        R, _, _, _ = kernels.fresnel(cos_i, cos_t, n_from, n_to)
+        reflected = tir | (bounce.tracer.uniform(rows.numel(), d) < R.detach())
+    bounce.tracer.counts["tir"] += tir.sum()
+    if bounce.tracer.fresnel:
+        bounce.tracer.counts["fresnel_reflected"] += (reflected & ~tir).sum()
+    mirror = kernels.reflect_direction(d, normal)
+    return torch.where(reflected.unsqueeze(-1), mirror, torch.nan_to_num(out)), reflected
+
+
+class Refract:
+    """Refraction into the element's material through its front (the side its normals
+    face) and out into the ambient medium through its back; see `refract_rows`."""
+
+    kind = "refract"
+
+    def __init__(self, material):
+        self.material = material
+        self.medium = None  # the id the tracer gives the material
+
+    def register(self, media):
+        self.medium = media.add(self.material)
+
+    def apply(self, bounce, rows, hit):
+        n_from = bounce.index(rows)
+        into = torch.where(hit.front, torch.full_like(hit.index, self.medium), torch.zeros_like(hit.index))
+        n_to = bounce.index(rows, into)
+        direction, reflected = refract_rows(bounce, rows, hit.normal, n_from, n_to)
+        bounce.set(rows, direction=direction, medium=torch.where(reflected, bounce.medium.index_select(0, rows), into))
+
+
+class Reflect:
+    """A perfect mirror (either side)."""
+
+    kind = "reflect"
+
+    def register(self, media):
+        pass
+
+    def apply(self, bounce, rows, hit):
+        bounce.set(rows, direction=kernels.reflect_direction(bounce.direction.index_select(0, rows), hit.normal))
+
+
+class Absorb:
+    """The ray ends here; its power is counted as absorbed."""
+
+    kind = "absorb"
+
+    def register(self, media):
+        pass
+
+    def apply(self, bounce, rows, hit):
+        bounce.stop(rows, "absorbed")
+
+
+class Detect:
+    """The ray ends on the detector; its power is counted and splatted into the image."""
+
+    kind = "detect"
+
+    def __init__(self, detector):
+        self.detector = detector
+
+    def register(self, media):
+        pass
+
+    def apply(self, bounce, rows, hit):
+        bounce.stop(rows, "detected")
+        bounce.tracer.detect(self.detector, hit.point, bounce.power_of(rows))
+
+
+INTERACTIONS = {"refract": Refract, "reflect": Reflect, "absorb": Absorb, "detect": Detect}

@@ -1,0 +1,272 @@
+"""Triangle meshes at scale: the nearest triangle in front of each ray, with gradients.
+
+The search is split in two phases (DESIGN.md):
+
+1. *Which triangle* each ray hits is found without gradients, by the fastest tool at
+   hand: Intel Embree (the `embreex` package) for tensors on the CPU, or a bounding
+   volume hierarchy searched in torch (`TorchBVH`: any device, memory bounded by
+   chunks) where Embree is missing or the tensors live elsewhere. `backend='auto'`
+   picks; 'embree', 'torch' or 'exhaustive' (every triangle, for a few) force one.
+2. The hit is then recomputed in torch for that face alone
+   (`core.surfaces.triangles.second_phase`: the distance to its plane, the point, the
+   unit normal, the side), so gradients reach ray origins, directions and vertex
+   positions at a cost of O(rays).
+
+The answer is the one of the watertight kernel `core.kernels.triangle_intersect` (edges
+and vertices count, back faces count, a hit must lie a few units in the last place in
+front of the start): the torch search uses it for every test, and so agrees with
+`intersect_w_triangle` ray by ray, ties at shared edges aside (the lowest index wins).
+
+Embree works in float32 and is watertight along shared edges but not at shared
+vertices (a ray through a vertex can slip between the triangles around it). Each
+query ray is therefore moved sideways by 8 float32 units in the last place of its
+coordinates (`JITTER`), and Embree's triangle is a candidate that the second phase
+confirms for the original ray, in the caller's dtype: rays clearly inside it are
+accepted as they are; the others go to the kernel. Where the kernel rejects the
+candidate, a ray that starts on it (it leaves that surface) is asked again a little
+further on; a ray that misses it by a hair (the move, or float32 against float64,
+carried it across an edge) is settled among the faces sharing a vertex with it, or by
+the exact torch search. What Embree finds to miss everything is a miss: this differs
+from the torch search only for rays within those few units in the last place of a
+mesh's outline (boundary edges, grazing silhouettes).
+"""
+import torch
+
+from .. import _checks, kernels
+from ..accel.bvh import TorchBVH, brute_force_search
+from ..accel.embree import EmbreeIndex, embree_available, settle
+from ..ray import Hit, Rays
+from .base import Surface, Tessellation
+from .triangles import face_table, second_phase
+
+BACKENDS = ("auto", "embree", "torch", "exhaustive")
+
+
+def _backend(backend, device):
+    if backend not in BACKENDS:
+        raise ValueError(f"backend: expected one of {', '.join(map(repr, BACKENDS))}, got {backend!r}")
+    if backend == "embree":
+        if not embree_available():
+            raise RuntimeError("backend='embree': the embreex package is not installed (pip install embreex)")
+        return "embree"
+    if backend == "auto":
+        return "embree" if embree_available() and device.type == "cpu" else "torch"
+    return backend
+
+
+class Mesh(Surface):
+    """A triangle mesh surface with `intersect(rays) -> Hit` (nearest hit per ray).
+
+    Either `vertices` `[V, 3]` and integer `faces` `[F, 3]` (indices into the vertices),
+    or a triangle soup `[F, 3, 3]` (or one triangle `[3, 3]`) with `faces=None`. The
+    vertex tensor may require grad: hits are differentiable with respect to it.
+    `backend` picks the search ('auto': Embree on the CPU where installed, else the
+    torch BVH; 'embree'; 'torch'). The acceleration structures are built on first use
+    and rebuilt only when the vertex tensor is replaced or changed in place.
+    Hit records: `index` is the face hit (-1 for a miss), `normal` the unit normal by
+    the right-hand rule over the face's vertex order, `front` true where the ray met
+    the side that normal points to (back faces are hits too).
+    """
+
+    def __init__(self, vertices, faces=None, backend="auto"):
+        self.soup = None
+        if faces is None:
+            self.soup = _checks.triangles(vertices, "vertices")
+            self.faces = torch.arange(3 * self.soup.shape[0], device=self.soup.device).reshape(-1, 3)
+        else:
+            self.vertices = _checks.points(_checks.geometry(vertices, "vertices"), "vertices")
+            faces = torch.as_tensor(faces, device=self.vertices.device)
+            if faces.ndim != 2 or faces.shape[1] != 3 or faces.is_floating_point() or faces.dtype == torch.bool:
+                raise _checks.shape_error("faces", "[F, 3] integers", faces)
+            faces = faces.long()
+            if faces.numel() and (faces.min() < 0 or faces.max() >= self.vertices.shape[0]):
+                raise ValueError(f"faces: indices must lie in 0..{self.vertices.shape[0] - 1}, "
+                                 f"got {int(faces.min())}..{int(faces.max())}")
+            self.faces = faces
+        _backend(backend, self.vertices.device)
+        self.backend = backend
+        self._accel = {}
+
+    @classmethod
+    def from_triangles(cls, triangles, backend="auto"):
+        """A mesh from a triangle soup `[T, 3, 3]`."""
+        return cls(triangles, None, backend)
+
+    def __len__(self):
+        return self.faces.shape[0]
+
+    @property
+    def vertices(self):
+        """Vertex positions `[V, 3]` (for a soup, its corners in order: a fresh view each time)."""
+        return self._vertices if self.soup is None else self.soup.reshape(-1, 3)
+
+    @vertices.setter
+    def vertices(self, value):
+        self.soup = None
+        self._vertices = value
+
+    @property
+    def dtype(self):
+        return self.vertices.dtype
+
+    @property
+    def device(self):
+        return self.vertices.device
+
+    @property
+    def triangles(self):
+        """The faces as a differentiable triangle soup `[F, 3, 3]`."""
+        return self.vertices[self.faces]
+
+    # Acceleration structures, keyed on the identity and version of the tensors they
+    # were built from (an in-place change bumps the version).
+    def _key(self):
+        if self.soup is not None:  # the faces of a soup are implied
+            return (id(self.soup), self.soup._version)
+        return (id(self._vertices), self._vertices._version, id(self.faces), self.faces._version)
+
+    def _cached(self, kind, build):
+        key = self._key()
+        entry = self._accel.get(kind)
+        if entry is None or entry[0] != key:
+            entry = (key, build())
+            self._accel[kind] = entry
+        return entry[1]
+
+    def embree(self):
+        """The Embree scene of this mesh (built on first use)."""
+        return self._cached("embree", lambda: EmbreeIndex(self.vertices, self.faces))
+
+    def bvh(self, dtype=None):
+        """The torch BVH of this mesh in `dtype` (default the vertices'; built on first use)."""
+        dtype = dtype or self.dtype
+        return self._cached(("bvh", dtype), lambda: TorchBVH(self.triangles.detach().to(dtype)))
+
+    def welded_faces(self):
+        """Faces `[F, 3]` over the distinct vertex positions (equal coordinates share an index)."""
+        def build():
+            _, inverse = torch.unique(self.vertices.detach(), dim=0, return_inverse=True)
+            return inverse[self.faces]
+        return self._cached("welded", build)
+
+    def rings(self):
+        """For each welded vertex the faces around it: `(offsets [V' + 1], faces [3F])`."""
+        def build():
+            welded = self.welded_faces().reshape(-1)
+            order = welded.argsort(stable=True)
+            counts = torch.bincount(welded, minlength=int(welded.max()) + 1 if welded.numel() else 0)
+            offsets = torch.cat((counts.new_zeros(1), torch.cumsum(counts, 0)))
+            return offsets, order // 3
+        return self._cached("rings", build)
+
+    def face_table(self, dtype=None):
+        """The per-face vectors of `face_table`, each `[F, 3]` (no gradients; built on first use)."""
+        dtype = dtype or self.dtype
+
+        def build():
+            v = self.vertices.detach().to(dtype)
+            return tuple(x.contiguous() for x in face_table(v[self.faces[:, 0]], v[self.faces[:, 1]], v[self.faces[:, 2]]))
+        return self._cached(("faces", dtype), build)
+
+    def scale(self):
+        """The largest |coordinate| of the finite vertices (built on first use)."""
+        return self._cached("scale", lambda: kernels.largest_finite(self.vertices.detach()))
+
+    def padded_normals(self, dtype=None):
+        """The unit face normals `[F + 1, 3]` after a zero row (for misses): row
+        `index + 1` is the normal of a hit record's face."""
+        dtype = dtype or self.dtype
+        def build():
+            unit = self.face_table(dtype)[4]
+            return torch.cat((unit.new_zeros(1, 3), unit))
+        return self._cached(("normals", dtype), build)
+
+    def bounding_spheres(self, dtype=None):
+        """Per face a centre `[F, 3]` and a radius `[F]` (widened by rounding) enclosing it."""
+        dtype = dtype or self.dtype
+        def build():
+            tri = self.triangles.detach().to(dtype)
+            centre = tri.mean(1)
+            radius = (tri - centre[:, None]).norm(dim=-1).amax(-1)
+            radius = radius * (1 + 64 * torch.finfo(dtype).eps) + 64 * torch.finfo(dtype).eps * centre.abs().amax(-1)
+            return centre, radius  # NaN for non-finite faces: never near a ray
+        return self._cached(("spheres", dtype), build)
+
+    def intersect(self, rays: Rays, leaving=None, backend=None) -> Hit:
+        """The nearest hit of each ray (`Hit`, differentiable), see the class notes.
+
+        `leaving` is accepted for the Surface interface and not needed: a ray starting
+        on a face is told apart by the kernel's self-hit bound and Embree's retries."""
+        return self._intersect(rays, backend)
+
+    def residual(self, points, index=None):
+        tri = self.triangles[index.clamp(min=0)]
+        n = kernels.normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+        return kernels.dot3(points - tri[:, 0], n).abs()
+
+    def bounds(self):
+        v = self.vertices.detach()
+        v = v[torch.isfinite(v).all(-1)]
+        return v.amin(0), v.amax(0)
+
+    def tessellate(self, detail=None):
+        return Tessellation(self.vertices.detach().double().cpu(), self.faces.cpu(), None)
+
+    def to(self, dtype=None, device=None):
+        """This mesh in another dtype or device (cached: the structures built for it are
+        kept while the vertices are unchanged)."""
+        dtype = dtype or self.dtype
+        device = torch.device(device) if device is not None else self.device
+        if dtype == self.dtype and device == self.device:
+            return self
+        def build():
+            faces = None if self.soup is not None else self.faces.to(device)
+            source = self.soup if self.soup is not None else self._vertices
+            return type(self)(source.to(device=device, dtype=dtype), faces, self.backend)
+        return self._cached(("to", dtype, device), build)
+
+    def _intersect(self, rays, backend=None, out=None):
+        """`intersect`; where nothing needs gradients, the points and normals are
+        written into `out` `[m, 2, 3]` (Odak's layout) when given, and the hit record's
+        `point` and `normal` are views of it."""
+        if not isinstance(rays, Rays):
+            raise TypeError(f"rays: expected core.Rays, got {type(rays).__name__} (use Rays.from_odak for [m, 2, 3])")
+        if rays.device != self.device:
+            raise ValueError(f"rays are on {rays.device}, the mesh on {self.device}: move one of them")
+        dtype = torch.promote_types(rays.dtype, self.dtype)
+        if rays.dtype != dtype:
+            rays = Rays(rays.origin.to(dtype), rays.direction.to(dtype))
+        vertices = self.vertices.to(dtype)
+        backend = _backend(self.backend if backend is None else backend, self.device)
+        origin, direction = rays.origin.detach(), rays.direction.detach()
+        with torch.no_grad():
+            if backend == "exhaustive":
+                index = brute_force_search(origin, direction, self.triangles.detach().to(dtype))
+            elif backend == "torch":
+                index = self.bvh(dtype).search(origin, direction)
+            else:
+                index = self.embree().query(origin, direction, distances=False).to(self.device)
+        if backend in ("torch", "exhaustive"):
+            return second_phase(rays, self, vertices, index, out=out)
+        hit, rows, near = second_phase(rays, self, vertices, index, checked=False, out=out)
+        if rows.numel():
+            with torch.no_grad():
+                settled = settle(self, origin[rows], direction[rows], index[rows], near)
+            again = second_phase(rays.select(rows), self, vertices, settled)
+            names = ("t", "point", "normal", "mask", "front", "index")
+            if any(getattr(hit, n).requires_grad or getattr(again, n).requires_grad for n in names):
+                hit = Hit(*(getattr(hit, n).index_put((rows,), getattr(again, n)) for n in names))
+            else:  # nothing to differentiate: mend the few disputed rows in place
+                for n in names:
+                    getattr(hit, n).index_put_((rows,), getattr(again, n))
+        return hit
+
+
+
+class Triangles(Mesh):
+    """A few triangles `[T, 3, 3]` (or one `[3, 3]`) searched exhaustively: every ray
+    against every triangle with the watertight kernel, then the shared second phase.
+    The simple reference; for many triangles use `Mesh` (Embree or the torch BVH)."""
+
+    def __init__(self, triangles):
+        super().__init__(_checks.triangles(triangles), None, backend="exhaustive")

@@ -1,0 +1,77 @@
+"""A plane, infinite or bounded by an aperture (a window, a stop)."""
+import torch
+
+from .. import _checks, kernels
+from ..geometry import orthonormal_frame, revolve, rectangle_corners
+from .aperture import Circular, Rectangular
+from .base import Surface, Tessellation, leaving_mask, make_hit
+
+
+class Plane(Surface):
+    """The plane through `point` with normal `normal` (any length, made unit).
+
+    aperture: None (infinite), or a `core.surfaces.aperture` shape in the plane's frame
+    (x along `right = up x normal`, y along `up`, the `up` hint as for the detector); a
+    ray outside it misses. `front` is true for rays meeting the side the normal points to.
+    """
+
+    smooth = False
+
+    def __init__(self, point, normal, aperture=None, up=None):
+        self.point = _checks.points(_checks.geometry(point, "point"), "point")[0]
+        normal = _checks.points(normal, "normal", like=self.point)[0]
+        if not bool(torch.any(normal != 0)):
+            raise ValueError("normal: expected a non-zero vector, got zeros")
+        up = None if up is None else _checks.points(up, "up", like=self.point)[0]
+        self.right, self.up, self.normal = orthonormal_frame(normal, up)
+        self.aperture = aperture
+
+    def local(self, points):
+        """(x, y) of points in the plane's frame."""
+        rel = points - self.point
+        return kernels.dot3(rel, self.right), kernels.dot3(rel, self.up)
+
+    def intersect(self, rays, leaving=None):
+        t, den = kernels.plane_intersect(rays.origin, rays.direction, self.point, self.normal)
+        # A start point computed on the plane is off it by the rounding of its coordinates.
+        scale = kernels.inf_norm(rays.origin - self.point) + self.point.abs().amax()
+        mask = (den != 0) & (t > kernels.SELF_HIT_ULPS * kernels.eps(t) * scale)
+        # A ray leaving the plane never meets it again (a line crosses a plane once).
+        mask = mask & ~leaving_mask(leaving, len(rays), rays.device)
+        t = torch.where(mask, t, torch.zeros_like(t))
+        if self.aperture is not None:
+            mask = mask & self.aperture.contains(*self.local(rays.at(t)))
+            t = torch.where(mask, t, torch.zeros_like(t))
+        return make_hit(rays, t, mask, self.normal.expand_as(rays.origin))
+
+    def residual(self, points, index=None):
+        return kernels.dot3(points - self.point, self.normal).abs()
+
+    def bounds(self):
+        reach = self.aperture.radius() if self.aperture is not None else float("inf")
+        return self.point - reach, self.point + reach
+
+    def tessellate(self, detail=None):
+        """The aperture's shape (a stop: a ring or frame around its opening, out to
+        `detail` or twice the opening); an infinite plane: a square of side `detail` (10)."""
+        point, right, up, normal = (v.detach().double().cpu() for v in (self.point, self.right, self.up, self.normal))
+        ap = self.aperture
+        if isinstance(ap, Circular):
+            outer = float(detail) if ap.outside and detail else (2 * ap.r if ap.outside else ap.r)
+            rings = [(ap.r, outer)] if ap.outside else [(ap.inner, ap.r)]
+            inner, r = rings[0]
+            v, f, _ = revolve([[inner, 0.0], [r, 0.0]], segments=128)
+            v = point + v[:, :1] * right + v[:, 1:2] * up
+            return Tessellation(v, f, None)
+        if isinstance(ap, Rectangular) and not ap.outside:
+            corners = rectangle_corners(point, normal, (ap.width, ap.height), up)
+            return Tessellation(corners, torch.tensor([[0, 1, 2], [0, 2, 3]]), None)
+        if isinstance(ap, Rectangular):
+            size = float(detail) if detail else 2 * max(ap.width, ap.height)
+            inner = rectangle_corners(point, normal, (ap.width, ap.height), up)
+            outer = rectangle_corners(point, normal, (size, size), up)
+            v = torch.cat((inner, outer))
+            f = [[i, (i + 1) % 4, 4 + (i + 1) % 4] for i in range(4)] + [[i, 4 + (i + 1) % 4, 4 + i] for i in range(4)]
+            return Tessellation(v, torch.tensor(f), None)
+        size = 10.0 if detail is None else float(detail)
+        return Tessellation(rectangle_corners(point, normal, (size, size), up), torch.tensor([[0, 1, 2], [0, 2, 3]]), None)
