@@ -24,6 +24,7 @@ from .interactions import INTERACTIONS, Absorb, refract_rows
 from .surfaces import Circular, Plane, Rectangular
 from .surfaces.cylinder import Cylinder
 from .surfaces.sag import Sag
+from .geometry import revolve
 
 D_LINE = 587.5618  # nm, the helium d line where catalogues quote n_d
 
@@ -69,6 +70,10 @@ class Element:
 
     def surfaces(self):
         return [(self.name, self.surface)]
+
+    def drawables(self, detail=None):
+        """What the Blender bridge draws: `[(name, material or None, Tessellation)]`."""
+        return [(self.name, self.material, self.surface.tessellate(detail))]
 
     def to(self, dtype=None, device=None):
         out = copy.copy(self)
@@ -181,6 +186,34 @@ class Lens(Element):
     @property
     def material(self):
         return self.glasses[0]
+
+    def drawables(self, detail=None):
+        """One closed solid per glass (a cemented doublet: two, sharing their interface),
+        each the exact revolved profile of its two sag surfaces and the edge between them,
+        creased at the rims, smooth elsewhere: `[(name, glass, Tessellation)]`.
+        `detail`: segments around (default 256: the polygon's silhouette is within
+        1 - cos(pi / 256) = 7.5e-5 of the diameter)."""
+        from .surfaces import Tessellation
+
+        segments = 256 if detail is None else int(detail)
+        out = []
+        frame = torch.stack((self.lens_surfaces[0].right, self.lens_surfaces[0].up, self.axis), 0).detach().double().cpu()
+        origin = self.position.detach().double().cpu()
+        for j, glass in enumerate(self.glasses):
+            front, back = self.lens_surfaces[j], self.lens_surfaces[j + 1]
+            pf, nf = front.profile()
+            pb, nb = back.profile()
+            pf = pf + torch.tensor([0.0, self.vertex_z[j]], dtype=torch.float64)
+            pb = pb + torch.tensor([0.0, self.vertex_z[j + 1]], dtype=torch.float64)
+            R = float(pf[-1, 0])
+            edge = torch.tensor([[R, float(pb[-1, 1])], [R, float(pf[-1, 1])]], dtype=torch.float64)
+            # back surface outward (faces +z), down the edge (faces +r), front surface inward (faces -z)
+            profile = torch.cat((pb, edge, pf.flip(0)))
+            normals = torch.cat((-nb, torch.tensor([[1.0, 0.0], [1.0, 0.0]], dtype=torch.float64), nf.flip(0)))
+            vertices, faces, vnormals = revolve(profile, normals, segments)
+            out.append((f"{self.name}" + (f" {j + 1}" if len(self.glasses) > 1 else ""), glass,
+                        Tessellation(origin + vertices @ frame, faces, vnormals @ frame)))
+        return out
 
     def to(self, dtype=None, device=None):
         out = copy.copy(self)

@@ -105,7 +105,8 @@ def revolve(profile, normals=None, segments=128):
     vertex on the axis, the others a ring of `segments` vertices. The faces' normals (by
     the right-hand rule) point to the left of the profile's direction in the (r, z)
     plane: a profile running outward in r at fixed z faces +z. normals `[P, 2]`: the
-    profile's unit normals (n_r, n_z) at its points, revolved with it (smooth shading)."""
+    profile's unit normals (n_r, n_z) at its points, revolved with it (smooth shading).
+    A point given twice in a row makes a crease: one ring for each of its two normals."""
     profile = torch.as_tensor(profile, dtype=torch.float64)
     phi = torch.arange(segments, dtype=torch.float64) * (2 * math.pi / segments)
     cos, sin = torch.cos(phi), torch.sin(phi)
@@ -124,7 +125,9 @@ def revolve(profile, normals=None, segments=128):
             rings.append(torch.arange(offset, offset + segments))
             offset += segments
     faces = []
-    for a, b in zip(rings[:-1], rings[1:]):
+    for i, (a, b) in enumerate(zip(rings[:-1], rings[1:])):
+        if bool((profile[i] == profile[i + 1]).all()):
+            continue  # a repeated point is a crease (two normals), not a band
         a1, b1 = a.roll(-1), b.roll(-1)
         for tri in (torch.stack((a, b1, a1), 1), torch.stack((a, b, b1), 1)):
             keep = (tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])

@@ -51,6 +51,9 @@ class Sag(Surface):
     """
 
     kind = "sag"
+    # The asphere iteration stops when no step moves t by more than this many units in
+    # the last place of t (a class default; set it on an instance to trade time for error).
+    newton_ulps = 4.0
 
     def __init__(self, radius=math.inf, conic=0.0, aspheric=(), position=(0.0, 0.0, 0.0), axis=(0.0, 0.0, 1.0),
                  aperture=None, up=None):
@@ -195,7 +198,7 @@ class Sag(Surface):
                 moved = (new - t).abs()
                 t = torch.where(bracketed, new, t)
                 self.last_iterations = step + 1
-                if not bool((bracketed & (moved > 4 * kernels.eps(t) * t.abs().clamp(min=1e-30))).any()):
+                if not bool((bracketed & (moved > self.newton_ulps * kernels.eps(t) * t.abs().clamp(min=1e-30))).any()):
                     break
             mask = bracketed
             if self.aperture is not None:
