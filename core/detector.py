@@ -43,18 +43,18 @@ class Detector(Surface):
         t = torch.where(ok, t, torch.zeros_like(t))
         point = rays.at(t)
         local = point - self.center
-        x, y = kernels.dot(local, self.right), kernels.dot(local, self.up)
+        x, y = kernels.dot3(local, self.right.expand_as(local)), kernels.dot3(local, self.up.expand_as(local))
         mask = ok & (x.abs() <= self.size[0] / 2) & (y.abs() <= self.size[1] / 2)
         t = torch.where(mask, t, torch.full_like(t, float("inf")))
         normal = self.normal.expand_as(point)
         index = torch.where(mask, torch.zeros_like(t, dtype=torch.long), torch.full_like(t, -1, dtype=torch.long))
-        return Hit(t, point, normal, mask, mask & (kernels.dot(rays.direction, self.normal) < 0), index)
+        return Hit(t, point, normal, mask, mask & (kernels.dot3(rays.direction, normal) < 0), index)
 
     def pixel_coordinates(self, points):
         """Continuous pixel coordinates `(column, row)` `[m]` of points on the plane;
         pixel centres sit at integers, (0, 0) the top-left pixel's centre."""
         local = points - self.center
-        x, y = kernels.dot(local, self.right), kernels.dot(local, self.up)
+        x, y = kernels.dot3(local, self.right.expand_as(local)), kernels.dot3(local, self.up.expand_as(local))
         width, height = self.resolution
         column = (x / self.size[0] + 0.5) * width - 0.5
         row = (0.5 - y / self.size[1]) * height - 0.5

@@ -22,6 +22,7 @@ import torch
 from . import _checks, kernels, materials
 from .interactions import INTERACTIONS, Absorb, refract_rows
 from .surfaces import Circular, Plane, Rectangular
+from .surfaces.base import make_hit
 from .surfaces.cylinder import Cylinder
 from .surfaces.sag import Sag
 from .geometry import revolve
@@ -228,35 +229,60 @@ class Lens(Element):
         o, d = first.to_local(origin, direction)
         return o, d
 
+    def _z_range(self):
+        """(z_min, z_max) of the solid in the lens frame."""
+        lo = min(vz + s._bracket_slab()[0] for vz, s in zip(self.vertex_z, self.lens_surfaces))
+        hi = max(vz + s._bracket_slab()[1] for vz, s in zip(self.vertex_z, self.lens_surfaces))
+        return lo, hi
+
     def intersect(self, rays, leaving=None):
+        """The nearest hit on the surfaces and the edge. Rays that all start before the
+        solid (z below its lowest point) can meet only the first surface or the edge first
+        (to reach another surface inside the diameter they cross the first); rays all after
+        it, only the last surface or the edge. Others are tested against everything."""
         o, d = self._local(rays.origin, rays.direction)
         scale = kernels.inf_norm(rays.origin)
-        best_t = torch.full((len(rays),), float("inf"), dtype=o.dtype, device=o.device)
-        best_j = torch.full((len(rays),), -1, dtype=torch.long, device=o.device)
         N = len(self.lens_surfaces)
-        for j, (vz, s) in enumerate(zip(self.vertex_z, self.lens_surfaces)):
-            shifted = o - o.new_tensor([0.0, 0.0, vz])
+        z_lo, z_hi = self._z_range()
+        candidates = range(N)
+        if leaving is None or not bool((leaving >= 0).any()):
+            if bool((o[:, 2] < z_lo).all()):
+                candidates = [0]
+            elif bool((o[:, 2] > z_hi).all()):
+                candidates = [N - 1]
+        best_t = best_j = None
+        for j in candidates:
+            vz, s = self.vertex_z[j], self.lens_surfaces[j]
+            shifted = o if vz == 0 else o - o.new_tensor([0.0, 0.0, vz])
             t, ok = s.local_intersect(shifted, d, None if leaving is None else leaving == j, scale)
+            if best_t is None:
+                best_t = torch.where(ok, t, torch.full_like(t, float("inf")))
+                best_j = torch.where(ok, j, torch.full_like(ok, -1, dtype=torch.long))
+                continue
             closer = ok & (t < best_t)
             best_t, best_j = torch.where(closer, t, best_t), torch.where(closer, j, best_j)
         t, ok = self.edge.local_intersect(o, d, None if leaving is None else leaving == N)
         closer = ok & (t < best_t)
-        best_t, best_j = torch.where(closer, t, best_t), torch.where(closer, N, best_j)
+        if bool(closer.any()):
+            best_t, best_j = torch.where(closer, t, best_t), torch.where(closer, N, best_j)
         mask = best_j >= 0
         t = torch.where(mask, best_t, torch.zeros_like(best_t))
         p = torch.addcmul(o, t.unsqueeze(-1), d)
         normal = self._local_normal(p, best_j)
-        from .surfaces.base import make_hit
         return make_hit(rays, t, mask, self.lens_surfaces[0].to_world(normal), best_j)
 
     def _local_normal(self, p, j):
         """Unit normals (lens frame) at local points on surface j (the edge: outward)."""
         N = len(self.lens_surfaces)
-        normal = torch.zeros_like(p)
+        normal = None
         for k, (vz, s) in enumerate(zip(self.vertex_z, self.lens_surfaces)):
             here = j == k
+            if bool(here.all()):
+                return s.local_normal(p - p.new_tensor([0.0, 0.0, vz]))
             if bool(here.any()):
-                normal = torch.where(here.unsqueeze(-1), s.local_normal(p - p.new_tensor([0.0, 0.0, vz])), normal)
+                n_k = s.local_normal(p - p.new_tensor([0.0, 0.0, vz]))
+                normal = n_k if normal is None else torch.where(here.unsqueeze(-1), n_k, normal)
+        normal = torch.zeros_like(p) if normal is None else normal
         edge = j == N
         if bool(edge.any()):
             radial = torch.stack((p[:, 0], p[:, 1], torch.zeros_like(p[:, 0])), -1) / self.edge.radius
@@ -303,66 +329,125 @@ class Lens(Element):
         """Sequential tracing from surface 0 (rays just refracted forward into gap 1).
 
         At each step the ray, on surface j inside the aperture, is checked not to meet
-        surface j again (the other root of its quadric, or the asphere's search), then
-        meets surface j + 1: inside the aperture, the segment stays inside the edge
-        cylinder (both ends are within it, and it is convex), so that hit is the nearest.
-        Rays that fail a check, reflect (total internal or Fresnel) or miss are left where
-        they are, in the state written so far, for the tracer's next bounce."""
+        surface j again, then meets surface j + 1: inside the aperture, the segment stays
+        inside the edge cylinder (both ends are within it, and it is convex), so that hit
+        is the nearest. A ray leaving surface j forward can meet it again only where the
+        side it enters is the convex one (curvature > 0: the other root of its quadric is
+        checked; an asphere is searched again). Rays that fail a check, reflect (total
+        internal or Fresnel) or miss are left in the state written so far for the tracer's
+        next bounce. The work is done on column tensors (x, y, z apart), a few dozen
+        elementwise operations per surface."""
         N = len(self.lens_surfaces)
         first = self.lens_surfaces[0]
-        o, d = first.to_local(point, direction)
-        media = self.media
         tracer = bounce.tracer
+        o, d = first.to_local(point, direction)
+        x, y, z = o.unbind(-1)
+        L, M, Nz = d.unbind(-1)
+        R2 = (self.diameter / 2) ** 2
         for j in range(N):
             s = self.lens_surfaces[j]
-            vz = o.new_tensor([0.0, 0.0, self.vertex_z[j]])
-            on_j = o - vz
+            vz = self.vertex_z[j]
+            c, k = s.curvature, s.conic
             # 1. Not again on surface j.
+            again = None
             if s.aspheric_terms:
-                t_again, again = s.local_intersect(on_j, d, torch.ones_like(rows, dtype=torch.bool))
-            else:
-                _, t_again, real, _ = kernels.conic_roots(on_j, d, s.curvature, s.conic)
-                p_again = torch.addcmul(on_j, t_again.unsqueeze(-1), d)
-                again = real & torch.isfinite(t_again) & (t_again > 0) & (1.0 - s.curvature * (1.0 + s.conic) * p_again[:, 2] >= 0)
-                again = again & s.aperture.contains(p_again[:, 0], p_again[:, 1])
-            tracer.note_residual(s.local_residual(on_j))
+                _, again = s.local_intersect(torch.stack((x, y, z - vz), -1), torch.stack((L, M, Nz), -1),
+                                             torch.ones_like(rows, dtype=torch.bool))
+            elif float(c) > 0:
+                zz = z - vz
+                ck = c * (1.0 + k)
+                G = Nz - torch.addcmul(c * torch.addcmul(x * L, y, M), ck * zz, Nz)
+                H = torch.addcmul(c * torch.addcmul(L * L, M, M), ck * Nz, Nz)
+                t2 = 2.0 * G / H  # the other root, F ~ 0 on the surface
+                xa, ya, za = torch.addcmul(x, t2, L), torch.addcmul(y, t2, M), torch.addcmul(zz, t2, Nz)
+                again = (t2 > 0) & (1.0 - ck * za >= 0) & (torch.addcmul(xa * xa, ya, ya) <= R2)
+            if again is not None and bool(again.any()):
+                keep = (~again).nonzero().squeeze(1)
+                rows, x, y, z, L, M, Nz = (v.index_select(0, keep) for v in (rows, x, y, z, L, M, Nz))
             if j == N - 1:
-                self._certify_exit(bounce, rows[~again], o[~again], d[~again])
+                self._certify_exit(bounce, rows, torch.stack((x, y, z), -1), torch.stack((L, M, Nz), -1))
                 return
-            keep = ~again
-            if not bool(keep.all()):
-                rows, o, d = rows[keep], o[keep], d[keep]
-                on_j = on_j[keep]
             if rows.numel() == 0:
                 return
             # 2. The next surface.
             nxt = self.lens_surfaces[j + 1]
-            vz1 = o.new_tensor([0.0, 0.0, self.vertex_z[j + 1]])
-            t, ok = nxt.local_intersect(o - vz1, d)
+            vz1 = self.vertex_z[j + 1]
+            zz = z - vz1
+            if nxt.aspheric_terms:
+                t, ok = nxt.local_intersect(torch.stack((x, y, zz), -1), torch.stack((L, M, Nz), -1))
+                nrm = None
+            else:
+                c, k = nxt.curvature, nxt.conic
+                ck = c * (1.0 + k)
+                F = torch.addcmul(c * torch.addcmul(x * x, y, y), ck * zz - 2.0, zz)
+                G = Nz - torch.addcmul(c * torch.addcmul(x * L, y, M), ck * zz, Nz)
+                H = torch.addcmul(c * torch.addcmul(L * L, M, M), ck * Nz, Nz)
+                disc = torch.addcmul(G * G, H, F, value=-1)
+                q = G + kernels.safe_sqrt(disc).copysign(G)
+                t = kernels.safe_divide(F, q)
+                ok = (disc >= 0) & (t > 0)
+            xn, yn, zn = torch.addcmul(x, t, L), torch.addcmul(y, t, M), torch.addcmul(zz, t, Nz)
+            r2 = torch.addcmul(xn * xn, yn, yn)
+            ok = ok & (r2 <= R2)
+            if not nxt.aspheric_terms:
+                ok = ok & (1.0 - ck * zn >= 0)
             if not bool(ok.all()):
-                rows, o, d, t = rows[ok], o[ok], d[ok], t[ok]
+                keep = ok.nonzero().squeeze(1)
+                rows, t, xn, yn, zn, L, M, Nz, r2 = (v.index_select(0, keep) for v in (rows, t, xn, yn, zn, L, M, Nz, r2))
+                if not nxt.aspheric_terms:
+                    F, q = F.index_select(0, keep), q.index_select(0, keep)
             if rows.numel() == 0:
                 return
-            start_world = bounce.origin.index_select(0, rows) if tracer.keeps_paths else None
-            o = torch.addcmul(o, t.unsqueeze(-1), d)
             tracer.travel(bounce, rows, t)
-            p_world = first.position + first.to_world(o)
-            if start_world is not None:
-                tracer.draw(bounce, rows, start_world, p_world)
-            # 3. Refract at surface j + 1 into the gap after it.
-            n_local = nxt.local_normal(o - vz1)
-            normal = first.to_world(n_local)
-            into = torch.full_like(rows, media[j + 2])
-            world_d, reflected = refract_rows(bounce, rows, normal, bounce.index(rows), bounce.index(rows, into))
-            medium = torch.where(reflected, bounce.medium.index_select(0, rows), into)
-            bounce.set(rows, origin=p_world, direction=world_d, medium=medium,
-                       leaving=torch.full_like(rows, j + 1))
-            go = ~reflected
-            if not bool(go.all()):
-                rows, o, world_d = rows[go], o[go], world_d[go]
+            # The normal (toward -z) and the residual of the hit.
+            if nxt.aspheric_terms:
+                local_point = torch.stack((xn, yn, zn), -1)
+                n = nxt.local_normal(local_point)
+                tracer.note_residual(nxt.local_residual(local_point))
+                nx, ny, nz = n.unbind(-1)
+            else:
+                nx, ny, nz = c * xn, c * yn, ck * zn - 1.0
+                if float(k) != 0:
+                    inv = torch.rsqrt(1.0 - k * c * c * r2)
+                    nx, ny, nz = nx * inv, ny * inv, nz * inv
+                # F at the hit, by the next step's arithmetic: |F| / 2 is its distance to first order.
+                tracer.note_residual((torch.addcmul(c * r2, ck * zn - 2.0, zn)).abs() * 0.5)
+            # 3. Refract at surface j + 1 into the gap after it (unit vectors, closed form).
+            into = self.media[j + 2]
+            n1 = bounce.index(rows)
+            n2 = bounce.index(rows, torch.full_like(rows, into))
+            mu = n1 / n2
+            cos_i = -torch.addcmul(torch.addcmul(L * nx, M, ny), Nz, nz)
+            kk = torch.addcmul((1.0 - mu) * (1.0 + mu), mu * mu, cos_i * cos_i)
+            tir = kk < 0
+            g = mu * cos_i - kernels.safe_sqrt(kk)
+            L2, M2, N2 = torch.addcmul(mu * L, g, nx), torch.addcmul(mu * M, g, ny), torch.addcmul(mu * Nz, g, nz)
+            reflected = tir
+            if tracer.fresnel:
+                cos_t = -torch.addcmul(torch.addcmul(L2 * nx, M2, ny), N2, nz)
+                R, _, _, _ = kernels.fresnel(cos_i, cos_t, n1, n2)
+                reflected = tir | (tracer.uniform(rows.numel(), R) < R.detach())
+                tracer.counts["fresnel_reflected"] += (reflected & ~tir).sum()
+            tracer.counts["tir"] += tir.sum()
+            z = zn + vz1
+            x, y = xn, yn
+            if bool(reflected.any()):
+                # Mirror the reflected ones, write their state and leave them to the tracer.
+                two = 2.0 * cos_i
+                Lr, Mr, Nr = torch.addcmul(L, two, nx), torch.addcmul(M, two, ny), torch.addcmul(Nz, two, nz)
+                L2, M2, N2 = (torch.where(reflected, a, b) for a, b in ((Lr, L2), (Mr, M2), (Nr, N2)))
+            p_world = first.position + first.to_world(torch.stack((x, y, z), -1))
+            d_world = first.to_world(torch.stack((L2, M2, N2), -1))
+            if tracer.keeps_paths:
+                tracer.draw(bounce, rows, bounce.origin.index_select(0, rows), p_world)
+            medium = torch.where(reflected, bounce.medium.index_select(0, rows), torch.full_like(rows, into))
+            bounce.set(rows, origin=p_world, direction=d_world, medium=medium, leaving=torch.full_like(rows, j + 1))
+            if bool(reflected.any()):
+                go = (~reflected).nonzero().squeeze(1)
+                rows, x, y, z, L2, M2, N2 = (v.index_select(0, go) for v in (rows, x, y, z, L2, M2, N2))
+            L, M, Nz = L2, M2, N2
             if rows.numel() == 0:
                 return
-            d = first.vector_to_local(world_d)
 
     def _certify_exit(self, bounce, rows, o, d):
         """Rays leaving the last surface forward that cannot meet this lens again on their

@@ -18,18 +18,15 @@ def refract_rows(bounce, rows, normal, n_from, n_to):
     `(direction [k, 3], reflected [k] bool)`. Power is unchanged either way: a ray is
     reflected with probability R, so the expected power splits as R and T = 1 - R."""
     d = bounce.direction.index_select(0, rows)
-    out, tir = kernels.refract_direction(d, normal, n_from, n_to)
-    reflected = tir
-    if bounce.tracer.fresnel:
-        cos_i = kernels.dot3(d, normal).abs()
-        cos_t = kernels.dot3(torch.nan_to_num(out), normal).abs()
-        R, _, _, _ = kernels.fresnel(cos_i, cos_t, n_from, n_to)
-        reflected = tir | (bounce.tracer.uniform(rows.numel(), d) < R.detach())
+    out, tir, cos_i, cos_t = kernels.refract_unit(d, normal, n_from, n_to)
     bounce.tracer.counts["tir"] += tir.sum()
-    if bounce.tracer.fresnel:
-        bounce.tracer.counts["fresnel_reflected"] += (reflected & ~tir).sum()
+    if not bounce.tracer.fresnel:
+        return out, tir
+    R, _, _, _ = kernels.fresnel(cos_i, cos_t, n_from, n_to)
+    reflected = tir | (bounce.tracer.uniform(rows.numel(), d) < R.detach())
+    bounce.tracer.counts["fresnel_reflected"] += (reflected & ~tir).sum()
     mirror = kernels.reflect_direction(d, normal)
-    return torch.where(reflected.unsqueeze(-1), mirror, torch.nan_to_num(out)), reflected
+    return torch.where((reflected & ~tir).unsqueeze(-1), mirror, out), reflected
 
 
 class Refract:

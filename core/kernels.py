@@ -138,8 +138,8 @@ def plane_intersect(origin, direction, point, normal):
     Returns `(t, denominator)`; `t` is NaN where the ray is parallel to the plane
     (denominator 0), Odak's convention.
     """
-    den = dot(normal, direction)
-    num = dot(normal, point - origin)
+    den = dot3(normal.expand_as(direction), direction)
+    num = dot3(normal.expand_as(direction), point - origin)
     t = safe_divide(num, den)
     return torch.where(den != 0, t, torch.full_like(t, float("nan"))), den
 
@@ -344,3 +344,24 @@ def fresnel(cos_i, cos_t, n1, n2):
     factor = safe_divide(b, a)
     rs2, rp2 = rs * rs, rp * rp
     return 0.5 * (rs2 + rp2), 0.5 * factor * (ts * ts + tp * tp), rs2, rp2
+
+
+def refract_unit(direction, normal, n1, n2):
+    """Snell's law for unit `direction` and unit `normal` `[k, 3]` (either orientation),
+    closed form by columns: `(direction [k, 3], tir [k], cos_i [k], cos_t [k])`. The cosines
+    are >= 0; under total internal reflection the direction is the mirror reflection.
+    `1 - mu^2 sin^2` is taken as `(1 - mu)(1 + mu) + mu^2 cos^2`, exact near grazing and
+    exactly cos^2 for mu = 1 (the ray goes straight on)."""
+    L, M, N = direction.unbind(-1)
+    nx, ny, nz = normal.unbind(-1)
+    dn = torch.addcmul(torch.addcmul(L * nx, M, ny), N, nz)
+    sign = torch.where(dn > 0, -torch.ones_like(dn), torch.ones_like(dn))  # the normal against the ray
+    cos_i = dn.abs()
+    mu = torch.as_tensor(n1, dtype=dn.dtype, device=dn.device) / torch.as_tensor(n2, dtype=dn.dtype, device=dn.device)
+    k = torch.addcmul((1.0 - mu) * (1.0 + mu), mu * mu, cos_i * cos_i)
+    tir = k < 0
+    root = safe_sqrt(k)
+    g = torch.where(tir, 2.0 * cos_i, mu * cos_i - root) * sign
+    scale = torch.where(tir, torch.ones_like(mu * cos_i), mu)
+    out = torch.stack((torch.addcmul(scale * L, g, nx), torch.addcmul(scale * M, g, ny), torch.addcmul(scale * N, g, nz)), -1)
+    return out, tir, cos_i, root

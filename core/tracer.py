@@ -72,6 +72,7 @@ class Bounce:
         self.leaving = hit.index
         self.skipped = torch.zeros((len(tracer.elements), m), dtype=torch.bool, device=rays.device) if tracer.certify else None
         self.element = None
+        self.owned = set()  # the arrays this bounce has copied, which it may write in place
 
     def index(self, rows, medium=None):
         """Index of refraction `[k]` of `medium` (ids `[k]`, default the rays' current) for `rows`."""
@@ -82,15 +83,15 @@ class Bounce:
         return self.tracer.power.index_select(0, rows)
 
     def set(self, rows, origin=None, direction=None, medium=None, leaving=None):
-        """New values for `rows` (differentiable scatter)."""
+        """New values for `rows`: a differentiable scatter where gradients flow, else in place."""
         if origin is not None:
-            self.origin = self.origin.index_put((rows,), origin.to(self.origin.dtype))
+            self.origin = _put(self.origin, rows, origin, "origin", self)
         if direction is not None:
-            self.direction = self.direction.index_put((rows,), direction.to(self.direction.dtype))
+            self.direction = _put(self.direction, rows, direction, "direction", self)
         if medium is not None:
-            self.medium = self.medium.index_put((rows,), medium)
+            self.medium = _put(self.medium, rows, medium, "medium", self)
         if leaving is not None:
-            self.leaving = self.leaving.index_put((rows,), leaving)
+            self.leaving = _put(self.leaving, rows, leaving, "leaving", self)
 
     def stop(self, rows, account):
         """The rays of `rows` end here; their power goes to `account` ('absorbed', 'detected')."""
@@ -130,9 +131,14 @@ class Tracer:
             raise ValueError(f"rays: the scene has a dispersive glass ({', '.join(names)}) but the rays carry no wavelength; "
                              "give Rays(..., wavelength=[m] nm) or use constant indices")
         # Per medium and emitted ray, its index (and absorption per scene unit): computed once.
+        self.wavelength_of = None
         if self.media.dispersive:
-            w = rays.wavelength
-            self.n_table = torch.stack([_index(mat, w) for mat in self.media.items])  # [media, m0]
+            # Sources emit blocks of one wavelength: the indices are computed per distinct
+            # wavelength (of consecutive runs), not per ray.
+            w, self.wavelength_of = torch.unique_consecutive(rays.wavelength.detach(), return_inverse=True)
+            if w.numel() > m0 // 2:
+                w, self.wavelength_of = rays.wavelength, torch.arange(m0, device=device)
+            self.n_table = torch.stack([_index(mat, w) for mat in self.media.items])  # [media, wavelengths]
         else:
             self.n_table = torch.tensor([float(mat.index()) for mat in self.media.items], dtype=dtype, device=device)
         self.alpha_table = None
@@ -163,7 +169,7 @@ class Tracer:
     def index_of(self, medium, rows):
         if self.n_table.ndim == 1:
             return self.n_table.index_select(0, medium)
-        return self.n_table[medium, self.ids.index_select(0, rows)]
+        return self.n_table[medium, self.wavelength_of.index_select(0, self.ids.index_select(0, rows))]
 
     def uniform(self, k, like):
         return torch.rand(k, generator=self.generator, dtype=like.dtype, device=like.device)
@@ -268,6 +274,18 @@ class Tracer:
         return bounces
 
 
+def _put(tensor, rows, values, name, bounce):
+    """`tensor` with `rows` replaced by `values`: in place on the bounce's own copy when no
+    gradient is involved (one copy per bounce, not one per write)."""
+    values = values.to(tensor.dtype)
+    if torch.is_grad_enabled() and (tensor.requires_grad or values.requires_grad):
+        return tensor.index_put((rows,), values)
+    if name not in bounce.owned:
+        tensor = tensor.clone()
+        bounce.owned.add(name)
+    return tensor.index_put_((rows,), values)
+
+
 class _Light:
     """The few fields `Tracer.draw` reads from a bounce, for drawing outside one."""
 
@@ -285,6 +303,9 @@ def _gather(rays, which, hits):
     mask = torch.zeros(m, dtype=torch.bool, device=rays.device)
     front = torch.zeros_like(mask)
     index = torch.full((m,), -1, dtype=torch.long, device=rays.device)
+    winners = [k for k in range(len(hits)) if bool((which == k).any())]
+    if len(winners) == 1 and hits[winners[0]][0] is None:
+        return hits[winners[0]][1]  # one element has every hit: its record is the answer (misses are misses there)
     for k, (rows, hit) in enumerate(hits):
         win = (which == k).nonzero().squeeze(1)
         if win.numel() == 0:

@@ -63,7 +63,7 @@ CASES = [
     (("center = [4.0, 0.0, 0.0]", "center = [4.0, 0.0]"), ["element[0].center", "a list of 3 numbers", "(a list of 2)"], 15),
     (('material = "glass"\nior = 1.5', 'material = "glas"\nior = 1.5'), ["element[0].material", "one of 'glass', 'mirror', 'absorber'", "'glas'"], 17),
     (("ior = 1.5", "ior = 0.5"), ["element[0].ior", ">= 1", "0.5"], 18),
-    (("ior = 1.5", 'glass = "BK-8"'), ["element[0].glass", "N-BK7", "'BK-8'"], 18),
+    (("ior = 1.5", 'glass = "BK-8"'), ["element[0].glass", "SCHOTT, OHARA, CDGM catalogues", "'BK-8'"], 18),
     (('type = "cone"', 'type = "laser"'), ["source[0].type", "'point', 'cone', 'collimated'", "'laser'"], 6),
     (("rays = 100", "rays = 0"), ["source[0].rays", "an integer >= 1", "0"], 10),
     (("rays = 100", "rays = 10.5"), ["source[0].rays", "an integer", "10.5"], 10),

@@ -35,7 +35,8 @@ class Plane(Surface):
         t, den = kernels.plane_intersect(rays.origin, rays.direction, self.point, self.normal)
         # A start point computed on the plane is off it by the rounding of its coordinates.
         scale = kernels.inf_norm(rays.origin - self.point) + self.point.abs().amax()
-        mask = (den != 0) & (t > kernels.SELF_HIT_ULPS * kernels.eps(t) * scale)
+        # |d.n| within a few ulps of 0 is a ray parallel to the plane (its t is rounding only).
+        mask = (den.abs() > 4 * kernels.eps(t)) & (t > kernels.SELF_HIT_ULPS * kernels.eps(t) * scale)
         # A ray leaving the plane never meets it again (a line crosses a plane once).
         mask = mask & ~leaving_mask(leaving, len(rays), rays.device)
         t = torch.where(mask, t, torch.zeros_like(t))

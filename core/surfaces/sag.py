@@ -224,6 +224,10 @@ class Sag(Surface):
     def local_normal(self, p):
         """Unit normals `[m, 3]` in the vertex frame at local points on the surface, pointing to -z."""
         r2 = torch.addcmul(p[:, 0] * p[:, 0], p[:, 1], p[:, 1])
+        if not self.aspheric_terms:  # the conic's gradient (c x, c y, c (1 + k) z - 1), of length sqrt(1 - k c^2 r^2)
+            c, k = self.curvature, self.conic
+            n = torch.stack((c * p[:, 0], c * p[:, 1], c * (1.0 + k) * p[:, 2] - 1.0), -1)
+            return n if float(k) == 0 else n * torch.rsqrt(1.0 - k * c * c * r2).unsqueeze(-1)
         _, slope = self.sag(r2)
         g = 2.0 * slope
         n = torch.stack((g * p[:, 0], g * p[:, 1], -torch.ones_like(g)), -1)
