@@ -145,7 +145,7 @@ class Lens(Element):
                 z = z + self.thickness[j - 1]
             try:
                 if isinstance(s, Sag):
-                    s = {"radius": 1.0 / s.curvature if float(s.curvature) else math.inf, "conic": s.conic, "aspheric": s.aspheric}
+                    s = {"radius": 1.0 / s.curvature if float(s.curvature.detach()) else math.inf, "conic": s.conic, "aspheric": s.aspheric}
                 unknown = set(s) - {"radius", "conic", "aspheric"}
                 if unknown:
                     raise ValueError(f"unknown key {sorted(unknown)[0]!r}; expected radius, conic, aspheric")
@@ -156,6 +156,10 @@ class Lens(Element):
             built.append(sag)
         self.lens_surfaces = built
         self.vertex_z = [0.0] + [float(sum(float(t) for t in self.thickness[:j])) for j in range(1, len(built))]
+        # The same as tensors (differentiable with respect to the thicknesses).
+        self.vertex_t = [torch.zeros((), dtype=position.dtype, device=position.device)]
+        for t in self.thickness:
+            self.vertex_t.append(self.vertex_t[-1] + t)
         self._check_no_crossing()
         rim = [vz + float(s.sag(torch.tensor(R * R, dtype=torch.float64))[0]) for vz, s in zip(self.vertex_z, built)]
         self.edge = Cylinder(R, min(rim), max(rim), position, axis, up)
@@ -221,6 +225,7 @@ class Lens(Element):
         out.lens_surfaces = [s.to(dtype, device) for s in self.lens_surfaces]
         out.edge = self.edge.to(dtype, device)
         out.position = self.position.to(device=device, dtype=dtype)
+        out.vertex_t = [v.to(device=device, dtype=dtype) for v in self.vertex_t]
         out.axis = self.axis.to(device=device, dtype=dtype)
         return out
 
@@ -252,8 +257,8 @@ class Lens(Element):
                 candidates = [N - 1]
         best_t = best_j = None
         for j in candidates:
-            vz, s = self.vertex_z[j], self.lens_surfaces[j]
-            shifted = o if vz == 0 else o - o.new_tensor([0.0, 0.0, vz])
+            vz, s = self.vertex_t[j], self.lens_surfaces[j]
+            shifted = o if j == 0 else _shift(o, vz)
             t, ok = s.local_intersect(shifted, d, None if leaving is None else leaving == j, scale)
             if best_t is None:
                 best_t = torch.where(ok, t, torch.full_like(t, float("inf")))
@@ -275,12 +280,12 @@ class Lens(Element):
         """Unit normals (lens frame) at local points on surface j (the edge: outward)."""
         N = len(self.lens_surfaces)
         normal = None
-        for k, (vz, s) in enumerate(zip(self.vertex_z, self.lens_surfaces)):
+        for k, (vz, s) in enumerate(zip(self.vertex_t, self.lens_surfaces)):
             here = j == k
             if bool(here.all()):
-                return s.local_normal(p - p.new_tensor([0.0, 0.0, vz]))
+                return s.local_normal(_shift(p, vz))
             if bool(here.any()):
-                n_k = s.local_normal(p - p.new_tensor([0.0, 0.0, vz]))
+                n_k = s.local_normal(_shift(p, vz))
                 normal = n_k if normal is None else torch.where(here.unsqueeze(-1), n_k, normal)
         normal = torch.zeros_like(p) if normal is None else normal
         edge = j == N
@@ -346,14 +351,14 @@ class Lens(Element):
         R2 = (self.diameter / 2) ** 2
         for j in range(N):
             s = self.lens_surfaces[j]
-            vz = self.vertex_z[j]
+            vz = self.vertex_t[j]
             c, k = s.curvature, s.conic
             # 1. Not again on surface j.
             again = None
             if s.aspheric_terms:
                 _, again = s.local_intersect(torch.stack((x, y, z - vz), -1), torch.stack((L, M, Nz), -1),
                                              torch.ones_like(rows, dtype=torch.bool))
-            elif float(c) > 0:
+            elif float(c.detach()) > 0:
                 zz = z - vz
                 ck = c * (1.0 + k)
                 G = Nz - torch.addcmul(c * torch.addcmul(x * L, y, M), ck * zz, Nz)
@@ -371,7 +376,7 @@ class Lens(Element):
                 return
             # 2. The next surface.
             nxt = self.lens_surfaces[j + 1]
-            vz1 = self.vertex_z[j + 1]
+            vz1 = self.vertex_t[j + 1]
             zz = z - vz1
             if nxt.aspheric_terms:
                 t, ok = nxt.local_intersect(torch.stack((x, y, zz), -1), torch.stack((L, M, Nz), -1))
@@ -407,7 +412,7 @@ class Lens(Element):
                 nx, ny, nz = n.unbind(-1)
             else:
                 nx, ny, nz = c * xn, c * yn, ck * zn - 1.0
-                if float(k) != 0:
+                if float(k.detach()) != 0:
                     inv = torch.rsqrt(1.0 - k * c * c * r2)
                     nx, ny, nz = nx * inv, ny * inv, nz * inv
                 # F at the hit, by the next step's arithmetic: |F| / 2 is its distance to first order.
@@ -462,6 +467,11 @@ class Lens(Element):
         p = torch.addcmul(o, t_out.clamp(min=0).unsqueeze(-1), d)
         safe = (dz > 0) & (torch.addcmul(p[:, 0] * p[:, 0], p[:, 1], p[:, 1]) <= R * R)
         bounce.skip(rows[safe])
+
+
+def _shift(p, vz):
+    """Points `[m, 3]` moved by -vz along z (vz a 0-d tensor: differentiable)."""
+    return torch.stack((p[:, 0], p[:, 1], p[:, 2] - vz), -1)
 
 
 def paraxial(lens, wavelength=D_LINE):

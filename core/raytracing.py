@@ -221,6 +221,9 @@ def refract(vector, normvector, n1, n2, error=0.01):
     m = vector.shape[0]
     n1 = _checks.per_ray(n1, "n1", m, vector)
     n2 = _checks.per_ray(n2, "n2", m, vector)
+    for name, n in (("n1", n1), ("n2", n2)):
+        if n.numel() and not bool((n.detach() > 0).all()):
+            raise ValueError(f"{name}: expected indices of refraction > 0, got {float(n.detach().min())}")
     direction, _ = kernels.refract_direction(vector[:, 1], normvector[:, 1], n1, n2)
     return torch.stack((normvector[:, 0], direction), dim=1)
 

@@ -79,7 +79,7 @@ class Sag(Surface):
     # ----------------------------------------------------------------- the shape
     @property
     def radius(self):
-        c = float(self.curvature)
+        c = float(self.curvature.detach())
         return math.inf if c == 0 else 1.0 / c
 
     @property
@@ -88,7 +88,7 @@ class Sag(Surface):
 
     def rim_radius(self):
         """The r at which the conic's square root reaches 0 (None if it never does)."""
-        ck = float(self.curvature) ** 2 * (1.0 + float(self.conic))
+        ck = float(self.curvature.detach()) ** 2 * (1.0 + float(self.conic.detach()))
         return None if ck <= 0 else 1.0 / math.sqrt(ck)
 
     def sag(self, r2):
@@ -227,7 +227,7 @@ class Sag(Surface):
         if not self.aspheric_terms:  # the conic's gradient (c x, c y, c (1 + k) z - 1), of length sqrt(1 - k c^2 r^2)
             c, k = self.curvature, self.conic
             n = torch.stack((c * p[:, 0], c * p[:, 1], c * (1.0 + k) * p[:, 2] - 1.0), -1)
-            return n if float(k) == 0 else n * torch.rsqrt(1.0 - k * c * c * r2).unsqueeze(-1)
+            return n if float(k.detach()) == 0 else n * torch.rsqrt(1.0 - k * c * c * r2).unsqueeze(-1)
         _, slope = self.sag(r2)
         g = 2.0 * slope
         n = torch.stack((g * p[:, 0], g * p[:, 1], -torch.ones_like(g)), -1)
@@ -283,8 +283,8 @@ class Sag(Surface):
 
     def __repr__(self):
         parts = [f"radius={self.radius:g}"]
-        if float(self.conic):
-            parts.append(f"conic={float(self.conic):g}")
+        if float(self.conic.detach()):
+            parts.append(f"conic={float(self.conic.detach()):g}")
         if self.aspheric_terms:
             parts.append(f"aspheric={self.aspheric.tolist()}")
         return f"Sag({', '.join(parts)})"
