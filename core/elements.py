@@ -145,7 +145,7 @@ class Lens(Element):
                 z = z + self.thickness[j - 1]
             try:
                 if isinstance(s, Sag):
-                    s = {"radius": 1.0 / s.curvature if float(s.curvature.detach()) else math.inf, "conic": s.conic, "aspheric": s.aspheric}
+                    s = {"radius": s.radius_of_curvature, "conic": s.conic, "aspheric": s.aspheric}
                 unknown = set(s) - {"radius", "conic", "aspheric"}
                 if unknown:
                     raise ValueError(f"unknown key {sorted(unknown)[0]!r}; expected radius, conic, aspheric")
@@ -155,15 +155,40 @@ class Lens(Element):
                 raise ValueError(f"{name}: surfaces[{j}]: {error}") from None
             built.append(sag)
         self.lens_surfaces = built
-        self.vertex_z = [0.0] + [float(sum(float(t) for t in self.thickness[:j])) for j in range(1, len(built))]
-        # The same as tensors (differentiable with respect to the thicknesses).
-        self.vertex_t = [torch.zeros((), dtype=position.dtype, device=position.device)]
-        for t in self.thickness:
-            self.vertex_t.append(self.vertex_t[-1] + t)
+
         self._check_no_crossing()
-        rim = [vz + float(s.sag(torch.tensor(R * R, dtype=torch.float64))[0]) for vz, s in zip(self.vertex_z, built)]
-        self.edge = Cylinder(R, min(rim), max(rim), position, axis, up)
+        self.up = up
+        self._edge = None
         self.media = None
+
+    @property
+    def vertex_z(self):
+        """The vertices' z in the lens frame (floats)."""
+        out = [0.0]
+        for t in self.thickness:
+            out.append(out[-1] + float(t.detach()))
+        return out
+
+    @property
+    def edge(self):
+        """The edge cylinder at the diameter, from the lowest to the highest rim (rebuilt when
+        a radius, conic or thickness changes)."""
+        R = self.diameter / 2
+        rim = [vz + float(s.sag(torch.tensor(R * R, dtype=self.position.dtype, device=self.position.device))[0].detach())
+               for vz, s in zip(self.vertex_z, self.lens_surfaces)]
+        key = tuple(rim)
+        if self._edge is None or self._edge[0] != key:
+            self._edge = (key, Cylinder(R, min(rim), max(rim), self.position.detach(), self.axis.detach(), self.up))
+        return self._edge[1]
+
+    @property
+    def vertex_t(self):
+        """The vertices' z in the lens frame as tensors, summed from the thicknesses on each
+        use (differentiable with respect to them; each trace builds its own graph)."""
+        out = [torch.zeros((), dtype=self.position.dtype, device=self.position.device)]
+        for t in self.thickness:
+            out.append(out[-1] + t)
+        return out
 
     def __repr__(self):
         return f"Lens({self.name!r}, {len(self.lens_surfaces)} surfaces, {[g.name for g in self.glasses]}, diameter={self.diameter:g})"
@@ -223,9 +248,9 @@ class Lens(Element):
     def to(self, dtype=None, device=None):
         out = copy.copy(self)
         out.lens_surfaces = [s.to(dtype, device) for s in self.lens_surfaces]
-        out.edge = self.edge.to(dtype, device)
+        out._edge = None
         out.position = self.position.to(device=device, dtype=dtype)
-        out.vertex_t = [v.to(device=device, dtype=dtype) for v in self.vertex_t]
+        out.thickness = [t.to(device=device, dtype=dtype) for t in self.thickness]
         out.axis = self.axis.to(device=device, dtype=dtype)
         return out
 
@@ -256,8 +281,9 @@ class Lens(Element):
             elif bool((o[:, 2] > z_hi).all()):
                 candidates = [N - 1]
         best_t = best_j = None
+        vt = self.vertex_t
         for j in candidates:
-            vz, s = self.vertex_t[j], self.lens_surfaces[j]
+            vz, s = vt[j], self.lens_surfaces[j]
             shifted = o if j == 0 else _shift(o, vz)
             t, ok = s.local_intersect(shifted, d, None if leaving is None else leaving == j, scale)
             if best_t is None:
@@ -345,13 +371,14 @@ class Lens(Element):
         N = len(self.lens_surfaces)
         first = self.lens_surfaces[0]
         tracer = bounce.tracer
+        vt = self.vertex_t
         o, d = first.to_local(point, direction)
         x, y, z = o.unbind(-1)
         L, M, Nz = d.unbind(-1)
         R2 = (self.diameter / 2) ** 2
         for j in range(N):
             s = self.lens_surfaces[j]
-            vz = self.vertex_t[j]
+            vz = vt[j]
             c, k = s.curvature, s.conic
             # 1. Not again on surface j.
             again = None
@@ -376,7 +403,7 @@ class Lens(Element):
                 return
             # 2. The next surface.
             nxt = self.lens_surfaces[j + 1]
-            vz1 = self.vertex_t[j + 1]
+            vz1 = vt[j + 1]
             zz = z - vz1
             if nxt.aspheric_terms:
                 t, ok = nxt.local_intersect(torch.stack((x, y, zz), -1), torch.stack((L, M, Nz), -1))

@@ -47,7 +47,11 @@ class Refract:
         into = torch.where(hit.front, torch.full_like(hit.index, self.medium), torch.zeros_like(hit.index))
         n_to = bounce.index(rows, into)
         direction, reflected = refract_rows(bounce, rows, hit.normal, n_from, n_to)
-        bounce.set(rows, direction=direction, medium=torch.where(reflected, bounce.medium.index_select(0, rows), into))
+        bounce.set(rows, direction=direction, medium=torch.where(reflected, bounce.medium.index_select(0, rows), into),
+                   leaving=hit.index)
+        if getattr(bounce.element_surface, "convex", False):
+            # A ray that leaves a convex solid outward never meets it again on this segment.
+            bounce.skip(rows[~hit.front & ~reflected])
 
 
 class Reflect:

@@ -72,6 +72,7 @@ class Bounce:
         self.leaving = hit.index
         self.skipped = torch.zeros((len(tracer.elements), m), dtype=torch.bool, device=rays.device) if tracer.certify else None
         self.element = None
+        self.element_surface = None
         self.owned = set()  # the arrays this bounce has copied, which it may write in place
 
     def index(self, rows, medium=None):
@@ -257,6 +258,7 @@ class Tracer:
                 if rows.numel() == 0:
                     continue
                 step.element = k
+                step.element_surface = getattr(element, "surface", None)
                 element_hit = hit.select(rows)
                 self.note_residual(element.residual(element_hit.point, element_hit.index))
                 element.interact(step, rows, element_hit)

@@ -61,7 +61,9 @@ class Sag(Surface):
         like = self.position
         if not isinstance(radius, torch.Tensor) and not isinstance(radius, (int, float)):
             raise TypeError(f"radius: expected a number or a 0-d tensor, got {type(radius).__name__}")
-        self.curvature = curvature_of(radius, like)
+        # The radius as given (a tensor that may require grad, or a float64 number): the
+        # curvature is recomputed from it on every use, so each trace builds its own graph.
+        self.radius_of_curvature = radius.reshape(()) if isinstance(radius, torch.Tensor) else torch.tensor(float(radius), dtype=like.dtype, device=like.device)
         self.conic = _checks.as_tensor(conic, "conic", like=like).reshape(())
         self.aspheric = _checks.as_tensor(list(aspheric) if not isinstance(aspheric, torch.Tensor) else aspheric,
                                           "aspheric", like=like).reshape(-1)
@@ -77,6 +79,11 @@ class Sag(Surface):
         self._bracket = None
 
     # ----------------------------------------------------------------- the shape
+    @property
+    def curvature(self):
+        """c = 1 / radius (0 for flat), recomputed from the radius each time (differentiable)."""
+        return curvature_of(self.radius_of_curvature, self.position)
+
     @property
     def radius(self):
         c = float(self.curvature.detach())
@@ -154,8 +161,11 @@ class Sag(Surface):
         return t, mask
 
     def _bracket_slab(self):
-        """(z_min, z_max) of the surface over its aperture (sampled finely, widened)."""
-        if self._bracket is None:
+        """(z_min, z_max, reach) of the surface over its aperture (sampled finely, widened;
+        recomputed when a parameter changes, e.g. in an optimization loop)."""
+        key = (float(self.radius_of_curvature.detach()), float(self.conic.detach()), tuple(self.aspheric.detach().tolist()))
+        if self._bracket is None or self._bracket_key != key:
+            self._bracket_key = key
             with torch.no_grad():
                 reach = self.aperture.radius() if self.aperture is not None else (self.rim_radius() or 1.0)
                 r = torch.linspace(0.0, reach, 4097, dtype=torch.float64)

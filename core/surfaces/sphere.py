@@ -10,6 +10,8 @@ class Sphere(Surface):
     """A sphere; `center` `[3]`, `radius` a number > 0 or 0-d tensor (both may require grad).
     Normals point outward; `front` is true for rays that enter it."""
 
+    convex = True  # a ray leaving it outward never meets it again
+
     def __init__(self, center, radius):
         self.center = _checks.points(_checks.geometry(center, "center"), "center")[0]
         self.radius = _checks.as_tensor(radius, "radius", like=self.center).reshape(())
