@@ -79,9 +79,7 @@ class Element:
     def to(self, dtype=None, device=None):
         out = copy.copy(self)
         out.surface = self.surface.to(dtype, device)
-        if hasattr(self.interaction, "detector"):
-            out.interaction = copy.copy(self.interaction)
-            out.interaction.detector = out.surface
+        out.interaction = self.interaction.on(out.surface)
         return out
 
     def __repr__(self):
@@ -123,7 +121,7 @@ class Lens(Element):
         if len(thickness) != len(surfaces) - 1:
             raise ValueError(f"{name}: thickness: expected {len(surfaces) - 1} centre thicknesses (one per gap "
                              f"between {len(surfaces)} surfaces), got {len(thickness)}")
-        glass = [glass] if isinstance(glass, (str, int, float)) or hasattr(glass, "dispersive") else list(glass)
+        glass = list(glass) if isinstance(glass, (list, tuple)) else [glass]
         if len(glass) != len(surfaces) - 1:
             raise ValueError(f"{name}: glass: expected {len(surfaces) - 1} glasses (one per gap), got {len(glass)}")
         self.glasses = [materials.glass(g) if isinstance(g, str) else (materials.Constant(g) if isinstance(g, (int, float)) else g)

@@ -42,6 +42,10 @@ class Refract:
     def register(self, media):
         self.medium = media.add(self.material)
 
+    def on(self, surface):
+        """This interaction for the same element with its surface cast (see Element.to)."""
+        return self
+
     def apply(self, bounce, rows, hit):
         n_from = bounce.index(rows)
         into = torch.where(hit.front, torch.full_like(hit.index, self.medium), torch.zeros_like(hit.index))
@@ -62,6 +66,9 @@ class Reflect:
     def register(self, media):
         pass
 
+    def on(self, surface):
+        return self
+
     def apply(self, bounce, rows, hit):
         bounce.set(rows, direction=kernels.reflect_direction(bounce.direction.index_select(0, rows), hit.normal))
 
@@ -73,6 +80,9 @@ class Absorb:
 
     def register(self, media):
         pass
+
+    def on(self, surface):
+        return self
 
     def apply(self, bounce, rows, hit):
         bounce.stop(rows, "absorbed")
@@ -88,6 +98,9 @@ class Detect:
 
     def register(self, media):
         pass
+
+    def on(self, surface):
+        return Detect(surface)
 
     def apply(self, bounce, rows, hit):
         bounce.stop(rows, "detected")

@@ -7,6 +7,7 @@ import torch
 
 from .. import kernels
 from ..ray import Hit
+from .aperture import Aperture
 
 
 class Tessellation(NamedTuple):
@@ -64,7 +65,7 @@ class Surface:
         for name, value in vars(self).items():
             if isinstance(value, torch.Tensor):
                 setattr(out, name, value.to(device=device, dtype=dtype if value.is_floating_point() else None))
-            elif hasattr(value, "to") and hasattr(value, "contains"):  # an aperture
+            elif isinstance(value, Aperture):
                 setattr(out, name, value.to(dtype, device))
         return out
 
