@@ -127,7 +127,7 @@ def vendored(name):
 
 def stack(context=None):
     """The modules the operators use: torch, the core's (`scene`, `sources`, `detector`,
-    `materials`, `surfaces`) and the bridge (`blender`). Raises MissingTorch."""
+    `materials`, `surfaces`, `elements`) and the bridge (`blender`). Raises MissingTorch."""
     torch = import_torch(context)
     return SimpleNamespace(
         torch=torch,
@@ -136,6 +136,7 @@ def stack(context=None):
         detector=vendored("core.detector"),
         materials=vendored("core.materials"),
         surfaces=vendored("core.surfaces"),
+        elements=vendored("core.elements"),
         blender=vendored("odak_blender.blender"),
         materials_bridge=vendored("odak_blender.blender._materials"),
     )

@@ -8,10 +8,12 @@ import time
 import bmesh
 import bpy
 import numpy as np
-from bpy.props import EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, IntVectorProperty, StringProperty
+from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, IntVectorProperty,
+                       StringProperty)
 
 from . import deps, drawing, reading
-from .properties import GLASSES, KIND_OF_LIGHT, LIGHT_TYPES, MEDIA, PATH_OPTIONS, ROLES, SOURCE_KINDS
+from .properties import (KIND_OF_LIGHT, LENS_DEFAULTS, LIGHT_TYPES, MEDIA, PATH_OPTIONS, ROLES, SOURCE_KINDS,
+                         glass_property)
 
 UNDO = {"REGISTER", "UNDO"}
 
@@ -29,9 +31,11 @@ def _stack_or_report(operator, context):
         return None
 
 
-def _place(context, obj):
-    """Link a new object into the active collection at the 3D cursor, selected and active alone."""
-    (context.collection or context.scene.collection).objects.link(obj)
+def _place(context, obj, linked=False):
+    """Link a new object into the active collection (unless `linked`) at the 3D cursor, selected and
+    active alone."""
+    if not linked:
+        (context.collection or context.scene.collection).objects.link(obj)
     obj.location = context.scene.cursor.location
     for other in context.selected_objects:
         other.select_set(False)
@@ -153,7 +157,7 @@ class ODAK_OT_add_glass_sphere(bpy.types.Operator):
                               description="Icosphere subdivisions (4: 1280 triangles)")
     medium: EnumProperty(name="Medium", items=MEDIA, default="INDEX")
     ior: FloatProperty(name="IOR", default=1.5, soft_min=1.0, soft_max=4.0, precision=4)
-    glass: EnumProperty(name="Glass", items=[(g, g, "") for g in GLASSES], default="N-BK7")
+    glass: glass_property()
 
     def execute(self, context):
         if not self.radius > 0:
@@ -165,7 +169,10 @@ class ODAK_OT_add_glass_sphere(bpy.types.Operator):
         stack = _stack_or_report(self, context)
         if stack is None:
             return {"CANCELLED"}
-        medium = stack.materials.glass(self.glass) if self.medium == "GLASS" else self.ior
+        try:
+            medium = stack.materials.glass(self.glass) if self.medium == "GLASS" else self.ior
+        except ValueError as error:
+            return _fail(self, str(error))
         bm = bmesh.new()
         bmesh.ops.create_icosphere(bm, subdivisions=self.subdivisions, radius=self.radius)
         obj = _mesh_object("Glass sphere", bm)
@@ -176,6 +183,109 @@ class ODAK_OT_add_glass_sphere(bpy.types.Operator):
         settings.interaction, settings.medium, settings.ior, settings.glass = "REFRACT", self.medium, max(self.ior, 0.01), self.glass
         settings.role = "ELEMENT"
         self.report({"INFO"}, f"added {obj.name!r}: radius {self.radius:g}, {len(obj.data.polygons)} triangles")
+        return {"FINISHED"}
+
+
+def _radius_text(radius):
+    return "flat" if radius == 0 else f"{radius:g}"
+
+
+class ODAK_OT_add_lens(bpy.types.Operator):
+    """Add a lens at the 3D cursor: a singlet, or a cemented doublet, from its prescription (radii,
+    centre thicknesses, diameter, catalogue glasses). Light goes through it along its local -Z axis;
+    the first surface's vertex is its origin. The trace builds the lens from this prescription and
+    the object's transform"""
+
+    bl_idname = "odak.add_lens"
+    bl_label = "Add Lens"
+    bl_options = UNDO
+
+    cemented: BoolProperty(name="Cemented Doublet", default=True,
+                           description="Three surfaces and two glasses (else a singlet: R1, R2, T1, Glass 1)")
+    radius_1: FloatProperty(name="R1", default=LENS_DEFAULTS["radius_1"], precision=4, subtype="DISTANCE",
+                            description="Signed radius of the first surface (positive: its centre of curvature lies "
+                                        "on the side the light travels to; 0: flat)")
+    radius_2: FloatProperty(name="R2", default=LENS_DEFAULTS["radius_2"], precision=4, subtype="DISTANCE",
+                            description="Signed radius of the second surface (0: flat)")
+    radius_3: FloatProperty(name="R3", default=LENS_DEFAULTS["radius_3"], precision=4, subtype="DISTANCE",
+                            description="Signed radius of the third surface of a cemented doublet (0: flat)")
+    thickness_1: FloatProperty(name="T1", default=LENS_DEFAULTS["thickness_1"], precision=4, subtype="DISTANCE",
+                               description="Centre thickness of the first glass")
+    thickness_2: FloatProperty(name="T2", default=LENS_DEFAULTS["thickness_2"], precision=4, subtype="DISTANCE",
+                               description="Centre thickness of the second glass (a cemented doublet)")
+    diameter: FloatProperty(name="Diameter", default=LENS_DEFAULTS["diameter"], precision=4, subtype="DISTANCE",
+                            description="Clear diameter of every surface and of the edge")
+    glass_1: glass_property("Glass 1", LENS_DEFAULTS["glass_1"], "Glass of the first element")
+    glass_2: glass_property("Glass 2", LENS_DEFAULTS["glass_2"], "Glass of the second element (a cemented doublet)")
+    segments: IntProperty(name="Segments", default=128, min=8, soft_max=512,
+                          description="Segments around the drawn solid (the trace uses the exact surfaces)")
+
+    def draw(self, context):
+        layout = self.layout
+        layout.prop(self, "cemented")
+        column = layout.column(align=True)
+        for name in ("radius_1", "radius_2") + (("radius_3",) if self.cemented else ()):
+            column.prop(self, name)
+        column = layout.column(align=True)
+        for name in ("thickness_1",) + (("thickness_2",) if self.cemented else ()):
+            column.prop(self, name)
+        layout.prop(self, "diameter")
+        for name in ("glass_1",) + (("glass_2",) if self.cemented else ()):
+            layout.prop(self, name)
+        layout.prop(self, "segments")
+
+    def execute(self, context):
+        count = 3 if self.cemented else 2
+        radii = [self.radius_1, self.radius_2, self.radius_3][:count]
+        thickness = [self.thickness_1, self.thickness_2][:count - 1]
+        names = [self.glass_1.strip(), self.glass_2.strip()][:count - 1]
+        if not (self.diameter > 0 and math.isfinite(self.diameter)):
+            return _fail(self, f"diameter: expected a positive length, got {self.diameter:g}")
+        for j, radius in enumerate(radii):
+            if not math.isfinite(radius):
+                return _fail(self, f"R{j + 1}: expected a finite radius (0 for a flat surface), got {radius:g}")
+        for j, value in enumerate(thickness):
+            if not (value >= 0 and math.isfinite(value)):
+                return _fail(self, f"T{j + 1}: expected a centre thickness >= 0, got {value:g}")
+        if not 8 <= self.segments <= 4096:
+            return _fail(self, f"segments: expected 8..4096, got {self.segments}")
+        stack = _stack_or_report(self, context)
+        if stack is None:
+            return {"CANCELLED"}
+        chosen = []
+        for j, name in enumerate(names):
+            try:
+                chosen.append(stack.materials.glass(name))
+            except ValueError as error:
+                text = str(error)
+                return _fail(self, f"glass {j + 1}: {text[len('glass: '):] if text.startswith('glass: ') else text}")
+        try:
+            lens = stack.elements.Lens("Lens", [{"radius": r} for r in radii], thickness, chosen, self.diameter,
+                                       position=(0.0, 0.0, 0.0), axis=(0.0, 0.0, -1.0), up=(0.0, 1.0, 0.0))
+            first = {k: float(v) for k, v in stack.elements.paraxial(lens).items()}
+            drawn = lens.drawables(self.segments)
+        except ValueError as error:
+            text = str(error)
+            return _fail(self, text[len("Lens: "):] if text.startswith("Lens: ") else text)
+        materials = [stack.blender.glass_material(glass, name=f"Lens {glass.name}") for _, glass, _ in drawn]
+        obj = stack.blender.add_pieces([(m, t) for m, (_, _, t) in zip(materials, drawn)], name="Lens",
+                                       collection=context.collection or context.scene.collection, kind="lens")
+        for material, glass in zip(materials, chosen):
+            material.name = f"{obj.name} {glass.name}"
+        _place(context, obj, linked=True)
+        settings = obj.odak_lens
+        settings.is_lens, settings.cemented, settings.diameter = True, self.cemented, self.diameter
+        settings.radius_1, settings.radius_2, settings.radius_3 = self.radius_1, self.radius_2, self.radius_3
+        settings.thickness_1, settings.thickness_2 = self.thickness_1, self.thickness_2
+        settings.glass_1, settings.glass_2 = names[0], names[1] if self.cemented else self.glass_2.strip()
+        settings.efl, settings.bfl, settings.ffl, settings.f_number = (first["efl"], first["bfl"], first["ffl"],
+                                                                       first["f_number"])
+        obj.odak.interaction, obj.odak.medium, obj.odak.glass = "REFRACT", "GLASS", names[0]
+        obj.odak.role = "ELEMENT"
+        kind = "cemented doublet" if self.cemented else "singlet"
+        self.report({"INFO"}, f"added {obj.name!r}: {kind} " + " | ".join(names) + f", R " +
+                    " / ".join(_radius_text(r) for r in radii) + f", EFL {first['efl']:.4g}, BFL {first['bfl']:.4g}, "
+                    f"f/{first['f_number']:.3g} (at 587.6 nm)")
         return {"FINISHED"}
 
 
@@ -365,5 +475,5 @@ class ODAK_OT_check_torch(bpy.types.Operator):
         return {"FINISHED"}
 
 
-classes = (ODAK_OT_mark, ODAK_OT_add_source, ODAK_OT_add_glass_sphere, ODAK_OT_add_mirror_plane,
+classes = (ODAK_OT_mark, ODAK_OT_add_source, ODAK_OT_add_glass_sphere, ODAK_OT_add_lens, ODAK_OT_add_mirror_plane,
            ODAK_OT_add_detector, ODAK_OT_trace, ODAK_OT_clear_rays, ODAK_OT_render, ODAK_OT_check_torch)

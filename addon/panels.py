@@ -4,8 +4,9 @@ Drawing needs neither torch nor the core: the panels read the property groups an
 torch, search the paths without importing anything.
 """
 import bpy
+import numpy as np
 
-from . import deps
+from . import deps, glasses
 from .properties import SOURCE_KINDS
 
 LISTED = 12  # objects listed per section before "... and N more"
@@ -20,6 +21,43 @@ def _list(layout, objects, draw_row):
         draw_row(layout.row(align=True), obj)
     if len(objects) > LISTED:
         layout.label(text=f"... and {len(objects) - LISTED} more")
+
+
+def _glass_prop(layout, data, name, text=None):
+    """A glass field, marked where the name is not one of the catalogue's."""
+    row = layout.row(align=True)
+    value = getattr(data, name)
+    ok = glasses.match(value) is not None
+    row.alert = not ok
+    row.prop(data, name, **({} if text is None else {"text": text}))
+    if not ok:
+        row.label(text="", icon="ERROR")
+
+
+def lens_scale(obj):
+    """The object's uniform scale (the mean length of its axes): a lens's lengths scale with it."""
+    return float(np.linalg.norm(np.array(obj.matrix_world, dtype=np.float64)[:3, :3], axis=0).mean())
+
+
+def _draw_lens(layout, obj):
+    """A lens's prescription and first-order properties (computed by the core when it was made)."""
+    lens = obj.odak_lens
+    scale = lens_scale(obj)
+    box = layout.box()
+    kind = "Cemented doublet" if lens.cemented else "Singlet"
+    box.label(text=f"{kind}: " + " | ".join(lens.glass_names()), icon="MESH_CIRCLE")
+    radii = ", ".join("flat" if r == 0 else f"{r * scale:.4g}" for r in lens.radii())
+    box.label(text=f"R {radii}")
+    box.label(text="T " + ", ".join(f"{t * scale:.4g}" for t in lens.thicknesses()) +
+                   f"   D {lens.diameter * scale:.4g}")
+    for j, name in enumerate(lens.glass_names()):
+        if glasses.match(name) is None:
+            box.label(text=f"Glass {j + 1} {name!r} is not in the catalogue", icon="ERROR")
+    first = layout.box()
+    first.label(text="Paraxial, 587.6 nm", icon="LIGHT_SUN")
+    first.label(text=f"EFL {lens.efl * scale:.5g}   BFL {lens.bfl * scale:.5g}")
+    first.label(text=f"FFL {lens.ffl * scale:.5g}   f/{lens.f_number:.3g}")
+    layout.label(text="Light travels along the local -Z axis", icon="INFO")
 
 
 def _mark_button(layout, role, text="Mark Selected"):
@@ -56,13 +94,18 @@ class ODAK_PT_object(_OdakPanel, bpy.types.Panel):
             elif settings.source_kind == "COLLIMATED":
                 layout.prop(settings, "beam_size")
             layout.label(text="Emits along the local -Z axis", icon="INFO")
+        elif settings.role == "ELEMENT" and obj.odak_lens.is_lens:
+            _draw_lens(layout, obj)
         elif settings.role == "ELEMENT":
             if obj.type != "MESH":
                 layout.label(text=f"A {obj.type.lower()} cannot be an element: use a mesh", icon="ERROR")
             layout.prop(settings, "interaction")
             if settings.interaction == "REFRACT":
                 layout.prop(settings, "medium")
-                layout.prop(settings, "ior" if settings.medium == "INDEX" else "glass")
+                if settings.medium == "INDEX":
+                    layout.prop(settings, "ior")
+                else:
+                    _glass_prop(layout, settings, "glass")
         elif settings.role == "DETECTOR":
             if obj.type != "MESH":
                 layout.label(text=f"A {obj.type.lower()} cannot be the detector: use a plane", icon="ERROR")
@@ -99,6 +142,7 @@ class ODAK_PT_elements(_OdakPanel, bpy.types.Panel):
         layout = self.layout
         row = layout.row(align=True)
         row.operator("odak.add_glass_sphere", text="Glass Sphere", icon="MESH_UVSPHERE")
+        row.operator("odak.add_lens", text="Lens", icon="MESH_CIRCLE")
         row.operator("odak.add_mirror_plane", text="Mirror", icon="MESH_PLANE")
         _mark_button(layout, "ELEMENT")
         elements = _marked(context, "ELEMENT")
@@ -106,10 +150,18 @@ class ODAK_PT_elements(_OdakPanel, bpy.types.Panel):
             layout.label(text="No optical element yet", icon="INFO")
 
         def row_of(row, obj):
-            row.label(text=obj.name, icon="MESH_DATA" if obj.type == "MESH" else "ERROR")
+            row.label(text=obj.name, icon="MESH_CIRCLE" if obj.odak_lens.is_lens else
+                      "MESH_DATA" if obj.type == "MESH" else "ERROR")
+            if obj.odak_lens.is_lens:
+                row.label(text=" | ".join(obj.odak_lens.glass_names()) +
+                               f"  f {obj.odak_lens.efl * lens_scale(obj):.4g}")
+                return
             row.prop(obj.odak, "interaction", text="")
             if obj.odak.interaction == "REFRACT":
-                row.prop(obj.odak, "ior" if obj.odak.medium == "INDEX" else "glass", text="")
+                if obj.odak.medium == "INDEX":
+                    row.prop(obj.odak, "ior", text="")
+                else:
+                    _glass_prop(row, obj.odak, "glass", text="")
         _list(layout, elements, row_of)
 
 

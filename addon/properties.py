@@ -1,14 +1,28 @@
-"""Settings saved with the .blend: `Object.odak` (what an object is to the tracer) and
-`Scene.odak` (how the scene is traced and drawn)."""
+"""Settings saved with the .blend: `Object.odak` (what an object is to the tracer),
+`Object.odak_lens` (a lens's prescription, for objects made by Add Lens) and `Scene.odak` (how the
+scene is traced and drawn)."""
 import math
 
 import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
                        IntVectorProperty, PointerProperty, StringProperty)
 
-# The core's glass catalogue (core.materials.GLASSES), listed here so that the panel draws
-# without importing the core (and torch); a test keeps the two lists equal.
-GLASSES = ("FUSED-SILICA", "N-BK7", "N-SF11")
+from . import glasses
+
+
+def search_glasses(self, context, edit_text):
+    """The search list of a glass field: the core's catalogue (the 516 glasses of SCHOTT, OHARA
+    and CDGM, and FUSED-SILICA), read without importing the core; see glasses.py."""
+    return glasses.search(edit_text)
+
+
+def glass_property(name="Glass", default="N-BK7", description="Catalogue glass inside the element"):
+    """A glass name: type to search the catalogue (name, maker, n_d, V_d; names that begin with the
+    text first). Any text is kept (a search that has to match would run on every redraw); the panel
+    marks a name the catalogue lacks, and the trace refuses it with the core's close matches."""
+    return StringProperty(name=name, default=default, search=search_glasses, search_options={"SUGGESTION"},
+                          description=description + " (type to search the SCHOTT, OHARA and CDGM catalogues)")
+
 
 ROLES = (
     ("NONE", "None", "Not part of the trace"),
@@ -83,8 +97,7 @@ class OdakObjectSettings(bpy.types.PropertyGroup):
                          description="Where a refracting element's index of refraction comes from")
     ior: FloatProperty(name="IOR", default=1.5, min=0.01, soft_min=1.0, soft_max=4.0, precision=4,
                        description="Index of refraction inside the element (the scene's ambient index outside)")
-    glass: EnumProperty(name="Glass", items=[(g, g, f"{g} (Sellmeier)") for g in GLASSES], default="N-BK7",
-                        description="Catalogue glass inside the element")
+    glass: glass_property()
     # --- detector
     resolution: IntVectorProperty(name="Resolution", size=2, default=(256, 256), min=1, max=8192,
                                   description="Image width and height in pixels")
@@ -121,18 +134,65 @@ class OdakSceneSettings(bpy.types.PropertyGroup):
     last_report: StringProperty(name="Last Report", default="")
 
 
-classes = (OdakObjectSettings, OdakSceneSettings)
+# A lens as Add Lens makes it: its prescription in the object's local frame. Light travels along the
+# object's local -Z axis (as a source emits); the first surface's vertex is the object's origin.
+LENS_DEFAULTS = dict(radius_1=1.311, radius_2=-0.8772, radius_3=-11.4594, thickness_1=0.3543, thickness_2=0.0984,
+                     diameter=1.0, glass_1="N-BAF10", glass_2="N-SF10")  # a 1" f = 50 mm achromat, scaled to 1
+
+
+class OdakLensSettings(bpy.types.PropertyGroup):
+    """A lens's prescription (in the object's local units, scaled with a uniform object scale) and its
+    first-order properties at 587.6 nm, computed by the core when the lens was made."""
+
+    is_lens: BoolProperty(name="Lens", default=False,
+                          description="The object is a lens: the trace builds it from this prescription and the "
+                                      "object's transform, not from its mesh")
+    cemented: BoolProperty(name="Cemented Doublet", default=False,
+                           description="Three surfaces and two glasses (else a singlet: two surfaces, one glass)")
+    radius_1: FloatProperty(name="R1", default=0.0, precision=4, description="Signed radius of curvature of the "
+                            "first surface (positive: its centre lies on the side the light goes to; 0: flat)")
+    radius_2: FloatProperty(name="R2", default=0.0, precision=4, description="Signed radius of the second surface")
+    radius_3: FloatProperty(name="R3", default=0.0, precision=4, description="Signed radius of the third surface "
+                            "(a cemented doublet)")
+    thickness_1: FloatProperty(name="T1", default=0.0, min=0.0, precision=4,
+                               description="Centre thickness between the first and second surfaces")
+    thickness_2: FloatProperty(name="T2", default=0.0, min=0.0, precision=4,
+                               description="Centre thickness between the second and third surfaces")
+    diameter: FloatProperty(name="Diameter", default=0.0, min=0.0, precision=4,
+                            description="Clear diameter of every surface and of the edge")
+    glass_1: glass_property("Glass 1", "", "Glass between the first and second surfaces")
+    glass_2: glass_property("Glass 2", "", "Glass between the second and third surfaces")
+    efl: FloatProperty(name="EFL", default=0.0, precision=4, description="Effective focal length at 587.6 nm")
+    bfl: FloatProperty(name="BFL", default=0.0, precision=4,
+                       description="Back focal distance at 587.6 nm: last vertex to the rear focus")
+    ffl: FloatProperty(name="FFL", default=0.0, precision=4,
+                       description="Front focal distance at 587.6 nm: first vertex to the front focus")
+    f_number: FloatProperty(name="f-number", default=0.0, precision=3, description="EFL / diameter")
+
+    def radii(self):
+        return [self.radius_1, self.radius_2] + ([self.radius_3] if self.cemented else [])
+
+    def thicknesses(self):
+        return [self.thickness_1] + ([self.thickness_2] if self.cemented else [])
+
+    def glass_names(self):
+        return [self.glass_1] + ([self.glass_2] if self.cemented else [])
+
+
+classes = (OdakObjectSettings, OdakLensSettings, OdakSceneSettings)
 
 
 def register():
     for cls in classes:
         bpy.utils.register_class(cls)
     bpy.types.Object.odak = PointerProperty(type=OdakObjectSettings, name="Odak")
+    bpy.types.Object.odak_lens = PointerProperty(type=OdakLensSettings, name="Odak Lens")
     bpy.types.Scene.odak = PointerProperty(type=OdakSceneSettings, name="Odak")
 
 
 def unregister():
     del bpy.types.Scene.odak
+    del bpy.types.Object.odak_lens
     del bpy.types.Object.odak
     for cls in reversed(classes):
         bpy.utils.unregister_class(cls)

@@ -3,7 +3,11 @@
 sources:   the object's world location; direction its local -Z axis (as Blender's lights and
            cameras point), the grid of a collimated source along its local X (width) and Y.
 elements:  mesh objects, as core meshes of their evaluated triangles in world space
-           (`odak_blender.blender.core_mesh_from_object`: modifiers and the transform applied).
+           (`odak_blender.blender.core_mesh_from_object`: modifiers and the transform applied);
+           a lens (made by Add Lens: `obj.odak_lens.is_lens`) as a core `Lens` from its
+           prescription, not its mesh: the first surface's vertex at the object's origin, light
+           travelling along its local -Z axis (as a source emits), every length times the
+           object's scale (which must be uniform).
 detector:  one mesh object: the rectangle its local bounding box spans in the local XY plane,
            centred on the box, facing local +Z, image rows from local +Y (top) down, columns
            along local +X; `resolution` pixels.
@@ -63,18 +67,60 @@ def source_from_object(obj, stack):
         raise SceneError(f"{obj.name!r} (source): {error}") from None
 
 
+def _glass(obj, stack, name, what="glass"):
+    """The core's glass for a name typed in the panel; a SceneError with its close matches if none."""
+    try:
+        return stack.materials.glass(name)
+    except ValueError as error:
+        text = str(error)
+        text = text[len("glass: "):] if text.startswith("glass: ") else text
+        raise SceneError(f"{obj.name!r}: {what}: {text}") from None
+
+
 def _material(obj, stack):
     settings = obj.odak
     if settings.interaction != "REFRACT":
         return None
     if settings.medium == "GLASS":
-        return stack.materials.glass(settings.glass)
+        return _glass(obj, stack, settings.glass)
     if not settings.ior > 0:
         raise SceneError(f"{obj.name!r}: ior: expected a positive index of refraction, got {settings.ior:g}")
     return stack.materials.Constant(settings.ior)
 
 
+def lens_frame(obj):
+    """`(position [3], axis [3], up [3], scale)` of a lens object in world space: its origin, its
+    local -Z and +Y axes (unit), and its uniform scale (SceneError where the scale is not uniform)."""
+    world = _world(obj)
+    lengths = np.linalg.norm(world[:3, :3], axis=0)
+    scale = float(lengths.mean())
+    if not np.isfinite(scale) or scale < 1e-12:
+        raise SceneError(f"{obj.name!r}: its transform has no lens axis (a zero scale?)")
+    if float(np.abs(lengths - scale).max()) > 1e-6 * scale:
+        raise SceneError(f"{obj.name!r}: a lens needs a uniform scale, got {lengths[0]:g} x {lengths[1]:g} x "
+                         f"{lengths[2]:g}: scale it evenly (or apply the scale and add the lens again)")
+    return world[:3, 3], -world[:3, 2] / lengths[2], world[:3, 1] / lengths[1], scale
+
+
+def lens_from_object(obj, stack):
+    """A core `Lens` named after the object from its prescription (`obj.odak_lens`) and transform."""
+    lens = obj.odak_lens
+    position, axis, up, scale = lens_frame(obj)
+    names = lens.glass_names()
+    glasses = [_glass(obj, stack, name, f"glass {j + 1}") for j, name in enumerate(names)]
+    surfaces = [{"radius": float(r) * scale} for r in lens.radii()]  # 0: flat, at any scale
+    try:
+        return stack.elements.Lens(obj.name, surfaces, [float(t) * scale for t in lens.thicknesses()], glasses,
+                                   float(lens.diameter) * scale, position=position, axis=axis, up=up)
+    except ValueError as error:
+        text = str(error)
+        text = text[len(obj.name) + 2:] if text.startswith(obj.name + ": ") else text
+        raise SceneError(f"{obj.name!r} (lens): {text}") from None
+
+
 def element_from_object(obj, stack, depsgraph, dtype):
+    if obj.odak_lens.is_lens:
+        return lens_from_object(obj, stack)
     if obj.type != "MESH":
         raise SceneError(f"{obj.name!r} is marked as an optical element but is a {obj.type.lower()} object, "
                          f"not a mesh: unmark it or use a mesh")

@@ -1,23 +1,25 @@
 """A traced core scene, built in Blender: elements, detector with its image, rays, camera, lights."""
-import torch
 
 from . import blender
 
 _last = {}
 
 
-def build_scene(scene, result=None, resolution=None, ray_radius=None, plane_size=10.0):
+def build_scene(scene, result=None, resolution=None, ray_radius=None, detail=None):
     """Reset Blender and build `scene` (a `core.scene.Scene`) with the trace `result`.
 
-    resolution: `(W, H)` overriding the camera's. Returns counts of what was made.
-    The Blender scene holds exactly what the scene describes: no default cube, light or camera.
+    Every element is drawn from its own `drawables(detail)`: one object per piece, named
+    by the piece (a lens: one closed solid per glass, 'achromat 1' and 'achromat 2' for a
+    cemented doublet), with the piece's glass or the element's mirror or absorber material.
+    resolution: `(W, H)` overriding the camera's. Returns counts of what was made
+    ('elements': elements, 'objects': their Blender objects). The Blender scene holds
+    exactly what the scene describes: no default cube, light or camera.
     """
     settings = scene.render
     blender.empty_scene(background=settings.get("background", (0.05, 0.05, 0.05)), samples=settings.get("samples", 32))
-    counts = {"elements": 0, "lights": 0, "ray segments": 0}
+    counts = {"elements": 0, "objects": 0, "lights": 0, "ray segments": 0}
     for element in scene.elements:
-        material = blender.material_for_element(element)
-        blender.add_surface(element.surface, name=element.name, material=material)
+        counts["objects"] += len(blender.add_element(element, detail=detail))
         counts["elements"] += 1
     if scene.detector is not None:
         image = None if result is None or result.image is None else result.image

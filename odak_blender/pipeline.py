@@ -4,7 +4,9 @@
 Python and from Blender's own Python. Every output is written to a temporary file and
 renamed, so an interrupted run never leaves a half-written file over a good one.
 """
+import copy
 import json
+import math
 import os
 import sys
 import threading
@@ -13,15 +15,17 @@ from importlib import resources
 
 import torch
 
+from core.elements import D_LINE, Lens, paraxial
 from core.scene import trace
 from core.scene_file import load_scene
 from core.tools import save_image, write_atomic
 
 
 def builtin_scenes():
-    """{name: path} of the scenes shipped in odak_blender/scenes."""
+    """{name: path} of the scenes shipped in odak_blender/scenes: 'default' first, then by name."""
     folder = resources.files("odak_blender") / "scenes"
-    return {p.name[:-5]: str(p) for p in sorted(folder.iterdir(), key=lambda p: p.name) if p.name.endswith(".toml")}
+    found = sorted((p for p in folder.iterdir() if p.name.endswith(".toml")), key=lambda p: (p.name != "default.toml", p.name))
+    return {p.name[:-5]: str(p) for p in found}
 
 
 def resolve_scene(name_or_path):
@@ -31,6 +35,73 @@ def resolve_scene(name_or_path):
     if name_or_path in scenes and not os.path.exists(name_or_path):
         return scenes[name_or_path]
     return name_or_path
+
+
+def lens_properties(scene):
+    """`{name: {efl, bfl, ffl, f_number}}` of each lens element (`core.elements.paraxial`, at the
+    d line, 587.56 nm, in air), in scene units; {} for a scene without lenses. A figure that is
+    not finite (a lens of zero power has no focus) is None."""
+    out = {}
+    for element in scene.elements:
+        if isinstance(element, Lens):
+            with torch.no_grad():
+                first = paraxial(element, D_LINE)
+            values = {key: float(first[key]) for key in ("efl", "bfl", "ffl", "f_number")}
+            out[element.name] = {key: (v if math.isfinite(v) else None) for key, v in values.items()}
+    return out
+
+
+def _lens_figure(lenses):
+    def text(value, digits=6):
+        return "none" if value is None else f"{value:.{digits}g}"
+
+    return "; ".join(f"{name}: EFL {text(p['efl'])}, BFL {text(p['bfl'])}, FFL {text(p['ffl'])}, "
+                     f"f/{text(p['f_number'], 4)}" for name, p in lenses.items()) + " (paraxial, 587.56 nm)"
+
+
+def spot(image, detector):
+    """`{power, centroid [x, y], rms_radius}` of a detector image `[H, W]`: its total power, the
+    power-weighted centre of its pixels in the detector's frame (x along `right`, y along `up`,
+    scene units, 0 at the centre) and the RMS distance of the power from that centre (None for an
+    empty image). Pixel-binned: exact to within a pixel's size / sqrt(6) per axis."""
+    image = image.detach().double().cpu()
+    height, width = image.shape
+    w, h = (float(v) for v in detector.size)
+    x = (torch.arange(width, dtype=torch.float64) + 0.5 - width / 2) * (w / width)
+    y = (height / 2 - torch.arange(height, dtype=torch.float64) - 0.5) * (h / height)
+    power = float(image.sum())
+    if not power > 0:
+        return {"power": power, "centroid": None, "rms_radius": None}
+    cx, cy = float((image.sum(0) * x).sum()) / power, float((image.sum(1) * y).sum()) / power
+    r2 = float((image * ((x[None, :] - cx) ** 2 + (y[:, None] - cy) ** 2)).sum()) / power
+    return {"power": power, "centroid": [cx, cy], "rms_radius": r2 ** 0.5}
+
+
+def spots(scene, result, dtype=torch.float32):
+    """`{wavelength: spot}` on the detector, one entry per wavelength of the scene's sources (for
+    several wavelengths, each traced alone: the image of the whole trace mixes them); {} without
+    a detector. `run` reports them for scenes with a lens element (what focuses a spot)."""
+    if scene.detector is None or result.image is None:
+        return {}
+    groups = {}
+    for source in scene.sources:
+        groups.setdefault(float(source.wavelength), []).append(source)
+    if len(groups) == 1:
+        return {f"{next(iter(groups)):g}": spot(result.image, scene.detector)}
+    out = {}
+    for wavelength, sources in groups.items():
+        part = copy.copy(scene)
+        part.sources = sources
+        with torch.no_grad():
+            alone = trace(part, keep_paths=0, dtype=dtype)
+        out[f"{wavelength:g}"] = spot(alone.image, scene.detector)
+    return out
+
+
+def _spot_figure(found):
+    parts = [f"{w} nm {s['rms_radius']:.4g}" if s["rms_radius"] is not None else f"{w} nm (nothing detected)"
+             for w, s in found.items()]
+    return "RMS radius " + ", ".join(parts) + " (scene units, about each spot's centroid)"
 
 
 class Stage:
@@ -78,7 +149,10 @@ def run(scene=None, out="out", samples=None, resolution=None, draw_rays=None, re
     """Trace (and render) a scene file or a built-in scene name; returns the summary dict.
 
     Writes into `out`: `detector.png` (if the scene has a detector), and when rendering
-    `render.png` and `scene.blend`; always `summary.json`.
+    `render.png` and `scene.blend`; always `summary.json`. The summary holds the trace's
+    `stats`, `lenses` (the first-order properties of each lens element, `lens_properties`),
+    `spots` (per wavelength: the detected power, centroid and RMS radius of the spot on the
+    detector, `spots`), the stages with their times and figures, and the outputs.
     """
     log = []
     path = resolve_scene(scene)
@@ -88,6 +162,12 @@ def run(scene=None, out="out", samples=None, resolution=None, draw_rays=None, re
             for source in scene_obj.sources:
                 source.count = int(rays)
         stage.figure = f"{len(scene_obj.sources)} source(s), {len(scene_obj.elements)} element(s) from {path}"
+    if any(isinstance(e, Lens) for e in scene_obj.elements):
+        with Stage("lenses", log, quiet) as stage:
+            lenses = lens_properties(scene_obj)
+            stage.figure = _lens_figure(lenses)
+    else:
+        lenses = {}
     settings = dict(scene_obj.render)
     samples = samples or settings.get("samples", 32)
     keep = settings.get("draw_rays", 200) if draw_rays is None else draw_rays
@@ -110,6 +190,11 @@ def run(scene=None, out="out", samples=None, resolution=None, draw_rays=None, re
             outputs["detector"] = os.path.join(out, "detector.png")
             save_image(outputs["detector"], image / peak if peak > 0 else image, cmin=0.0, cmax=1.0)
             stage.figure = f"{image.shape[1]}x{image.shape[0]} px, total {float(image.sum()):.6g} W, peak {peak:.3g} W/px"
+    found = {}
+    if result.image is not None and lenses:
+        with Stage("spots", log, quiet) as stage:
+            found = spots(scene_obj, result, dtype)
+            stage.figure = _spot_figure(found)
     if render:
         from . import build
         from . import blender
@@ -125,7 +210,8 @@ def run(scene=None, out="out", samples=None, resolution=None, draw_rays=None, re
             outputs["blend"] = os.path.join(out, "scene.blend")
             blender.save_blend(outputs["blend"])
             stage.figure = outputs["blend"]
-    summary = {"scene": scene_obj.name, "file": path, "stats": result.stats, "stages": log, "outputs": outputs}
+    summary = {"scene": scene_obj.name, "file": path, "stats": result.stats, "lenses": lenses,
+               "spots": found, "stages": log, "outputs": outputs}
     outputs["summary"] = os.path.join(out, "summary.json")
     write_atomic(outputs["summary"], json.dumps(summary, indent=2).encode())
     if not quiet:

@@ -26,9 +26,9 @@ SCENE_DEFAULTS = {
     "last_detected_rays": 0, "last_segments": 0, "last_emitted_power": 0.0, "last_detected_power": 0.0,
     "last_image_power": 0.0, "last_seconds": 0.0, "last_total_seconds": 0.0, "last_report": "",
 }
-OPERATORS = ("mark", "add_source", "add_glass_sphere", "add_mirror_plane", "add_detector", "trace", "clear_rays",
+OPERATORS = ("mark", "add_source", "add_glass_sphere", "add_lens", "add_mirror_plane", "add_detector", "trace", "clear_rays",
              "render", "check_torch")
-CHANGES_SCENE = ("mark", "add_source", "add_glass_sphere", "add_mirror_plane", "add_detector", "trace", "clear_rays")
+CHANGES_SCENE = ("mark", "add_source", "add_glass_sphere", "add_lens", "add_mirror_plane", "add_detector", "trace", "clear_rays")
 PANELS = ("ODAK_PT_object", "ODAK_PT_sources", "ODAK_PT_elements", "ODAK_PT_detector", "ODAK_PT_tracing")
 
 

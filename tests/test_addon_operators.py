@@ -12,7 +12,9 @@ import torch
 
 bpy = pytest.importorskip("bpy", reason="Blender as a Python module (pip install bpy==5.0.1)")
 
-from addon_helpers import MODULE, TORCH_MESSAGE  # noqa: E402
+import mathutils  # noqa: E402
+
+from addon_helpers import MODULE, TORCH_MESSAGE, RecordingLayout, draw_panels  # noqa: E402
 from core.detector import Detector  # noqa: E402
 from core.materials import Constant, glass  # noqa: E402
 from core.surfaces import Mesh  # noqa: E402
@@ -243,6 +245,22 @@ BAD_INPUT = {
     "add mirror, negative size": (lambda: None, lambda: bpy.ops.odak.add_mirror_plane(size=-1.0), "size"),
     "add detector, zero pixels": (lambda: None, lambda: bpy.ops.odak.add_detector(resolution=(0, 10)),
                                   "resolution: expected 1..8192 pixels each way, got 0 x 10"),
+    "add lens, unknown glass": (lambda: None, lambda: bpy.ops.odak.add_lens(glass_1="crown"),
+                                "glass 1: expected a glass name from the SCHOTT, OHARA, CDGM catalogues"),
+    "add lens, zero diameter": (lambda: None, lambda: bpy.ops.odak.add_lens(diameter=0.0), "diameter"),
+    "add lens, crossing surfaces": (lambda: None, lambda: bpy.ops.odak.add_lens(thickness_1=0.05),
+                                    "thickness: surfaces.0. and surfaces.1. cross inside the diameter"),
+    "add lens, negative thickness": (lambda: None, lambda: bpy.ops.odak.add_lens(cemented=True, thickness_2=-0.1),
+                                     "T2: expected a centre thickness >= 0"),
+    "trace, a lens of unknown glass": (lambda: (bpy.ops.odak.add_source(), bpy.ops.odak.add_lens(segments=16),
+                                                setattr(bpy.context.object.odak_lens, "glass_1", "crown")),
+                                       lambda: bpy.ops.odak.trace(), "'Lens': glass 1: expected a glass name"),
+    "trace, a lens scaled unevenly": (lambda: (bpy.ops.odak.add_source(), bpy.ops.odak.add_lens(segments=16),
+                                               setattr(bpy.context.object, "scale", (1.0, 2.0, 1.0))),
+                                      lambda: bpy.ops.odak.trace(), "'Lens': a lens needs a uniform scale"),
+    "trace, a sphere of unknown glass": (lambda: (bpy.ops.odak.add_source(), bpy.ops.odak.add_glass_sphere(medium="GLASS"),
+                                                  setattr(bpy.context.object.odak, "glass", "N-BK77")),
+                                         lambda: bpy.ops.odak.trace(), "'Glass sphere': glass: .*close matches: N-BK7"),
     "render, no camera": (lambda: bpy.ops.odak.add_source(), lambda: bpy.ops.odak.render(filepath="/tmp/odak-x.png"),
                           "the scene has no camera"),
     "render, unsaved relative path": (lambda: _camera(), lambda: bpy.ops.odak.render(filepath="//x.png"),
@@ -341,3 +359,159 @@ def test_undo_steps(addon, scene):
         bpy.ops.odak.add_source("EXEC_DEFAULT", True, rays=0)
     bpy.ops.ed.undo()  # the failed operator pushed no step: this undoes adding the source
     assert "Cone source" not in bpy.data.objects and "Glass sphere" in bpy.data.objects
+
+
+# ------------------------------------------------------------------ lenses
+
+N_D = {"N-BAF10": 1.67003, "N-SF10": 1.72828, "N-BK7": 1.51680}  # n_d of the SCHOTT data sheets
+
+
+def _sag(radius, r):
+    """z(r) of a spherical cap of signed radius (float64 NumPy; 0: flat)."""
+    if radius == 0:
+        return np.zeros_like(r)
+    c = 1.0 / radius
+    return c * r * r / (1.0 + np.sqrt(1.0 - (c * r) ** 2))
+
+
+def _pieces(obj):
+    """`[(vertices [V, 3], faces [F, 3])]` of each material slot's faces (local coordinates), each
+    checked to be a closed, consistently oriented manifold."""
+    mesh = obj.data
+    co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+    mesh.vertices.foreach_get("co", co)
+    co = co.reshape(-1, 3).astype(np.float64)
+    loops = np.empty(len(mesh.loops), dtype=np.int32)
+    mesh.loops.foreach_get("vertex_index", loops)
+    faces = loops.reshape(-1, 3).astype(np.int64)
+    slots = np.empty(len(mesh.polygons), dtype=np.int32)
+    mesh.polygons.foreach_get("material_index", slots)
+    out = []
+    for k in range(len(mesh.materials)):
+        f = faces[slots == k]
+        used = np.unique(f)
+        directed = np.concatenate((f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]))
+        keys = directed[:, 0] * len(co) + directed[:, 1]
+        assert np.unique(keys).size == keys.size and np.isin(directed[:, 1] * len(co) + directed[:, 0], keys).all()
+        edges = np.unique(np.sort(directed, axis=1), axis=0)
+        assert len(used) - len(edges) + len(f) == 2  # closed: a sphere's topology
+        out.append((co[used], f))
+    assert sum(len(f) for _, f in out) == len(faces)
+    return out
+
+
+def test_add_lens_makes_its_solids_and_keeps_its_prescription(addon, scene):
+    scene.cursor.location = (1.0, 2.0, 3.0)
+    assert bpy.ops.odak.add_lens(cemented=True, segments=64) == {"FINISHED"}
+    lens = bpy.context.object
+    assert lens.name == "Lens" and tuple(lens.location) == (1.0, 2.0, 3.0) and bpy.context.selected_objects == [lens]
+    assert (lens.odak.role, lens.odak.interaction) == ("ELEMENT", "REFRACT") and lens.odak_lens.is_lens
+    p = lens.odak_lens
+    defaults = addon.properties.LENS_DEFAULTS
+    radii, thickness = (defaults["radius_1"], defaults["radius_2"], defaults["radius_3"]), (defaults["thickness_1"], defaults["thickness_2"])
+    assert p.cemented and (p.radius_1, p.radius_2, p.radius_3) == pytest.approx(radii)
+    assert (p.thickness_1, p.thickness_2, p.diameter) == pytest.approx(thickness + (1.0,))
+    assert (p.glass_1, p.glass_2) == ("N-BAF10", "N-SF10")
+    # One closed solid per glass, each with its own glass's index at the d line.
+    assert [m.name for m in lens.data.materials] == ["Lens N-BAF10", "Lens N-SF10"]
+    for material, name in zip(lens.data.materials, ("N-BAF10", "N-SF10")):
+        assert blender.ior_of(material) == pytest.approx(N_D[name], abs=2e-5)
+    # Light goes along local -Z: the first vertex at the origin, the surfaces below it.
+    vertex_z = (0.0, thickness[0], thickness[0] + thickness[1])
+    for j, (vertices, _) in enumerate(_pieces(lens)):
+        r, depth = np.hypot(vertices[:, 0], vertices[:, 1]), -vertices[:, 2]
+        front, back = _sag(radii[j], r) + vertex_z[j], _sag(radii[j + 1], r) + vertex_z[j + 1]
+        on = (np.abs(depth - front) < 1e-6) | (np.abs(depth - back) < 1e-6) | (np.abs(r - 0.5) < 1e-6)
+        assert on.all() and r.max() == pytest.approx(0.5, abs=1e-6)
+    # The first-order properties the core computed, in the panel.
+    from core.elements import Lens, paraxial
+
+    core_lens = Lens("x", [{"radius": r} for r in radii], list(thickness), ["N-BAF10", "N-SF10"], 1.0)
+    first = {k: float(v) for k, v in paraxial(core_lens).items()}
+    assert (p.efl, p.bfl, p.ffl, p.f_number) == pytest.approx((first["efl"], first["bfl"], first["ffl"], first["f_number"]), rel=1e-6)
+    assert 1.9 < p.efl < 2.0  # the 1" f = 50 mm achromat, scaled to a diameter of 1
+    drawn = draw_panels(bpy.context)
+    labels = [c[1] for c in drawn["ODAK_PT_object"] if c[0] == "label"]
+    assert f"EFL {p.efl:.5g}   BFL {p.bfl:.5g}" in labels and f"FFL {p.ffl:.5g}   f/{p.f_number:.3g}" in labels
+    assert "Cemented doublet: N-BAF10 | N-SF10" in labels
+    assert ("operator", "odak.add_lens") in drawn["ODAK_PT_elements"]
+    for cemented, shown in ((True, ["radius_3", "thickness_2", "glass_2"]), (False, [])):
+        class Redo:  # the operator's Adjust Last Operation panel, drawn into a checking layout
+            bl_rna = bpy.ops.odak.add_lens.get_rna_type()
+            layout = RecordingLayout()
+        Redo.cemented = cemented
+        addon.operators.ODAK_OT_add_lens.draw(Redo(), bpy.context)
+        props = [c[1].split(".")[1] for c in Redo.layout.calls if c[0] == "prop"]
+        assert props == ["cemented", "radius_1", "radius_2"] + shown[:1] + ["thickness_1"] + shown[1:2] + \
+            ["diameter", "glass_1"] + shown[2:] + ["segments"]
+    lens.scale = (2.0, 2.0, 2.0)  # a uniform scale scales every length
+    bpy.context.view_layer.update()
+    labels = [c[1] for c in draw_panels(bpy.context)["ODAK_PT_object"] if c[0] == "label"]
+    assert f"EFL {2 * p.efl:.5g}   BFL {2 * p.bfl:.5g}" in labels
+    # A singlet: the thick-lens formula (independent of the core) for its focal length.
+    assert bpy.ops.odak.add_lens(cemented=False, radius_1=50.0, radius_2=-40.0, thickness_1=5.0, diameter=20.0, glass_1="N-BK7") == {"FINISHED"}
+    singlet = bpy.context.object
+    assert singlet.name == "Lens.001" and [m.name for m in singlet.data.materials] == ["Lens.001 N-BK7"]
+    assert len(_pieces(singlet)) == 1
+    n = 1.5168
+    power = (n - 1) * (1 / 50.0 + 1 / 40.0 + (n - 1) * 5.0 / (n * 50.0 * -40.0))
+    assert singlet.odak_lens.efl == pytest.approx(1 / power, rel=2e-4)  # n at 587.5618 nm vs n_d rounded
+    assert singlet.odak_lens.f_number == pytest.approx(singlet.odak_lens.efl / 20.0, rel=1e-6)
+    assert not singlet.odak_lens.cemented and singlet.odak_lens.glass_names() == ["N-BK7"]
+
+
+@pytest.mark.parametrize("prescription", [dict(cemented=False, radius_1=2.5, radius_2=-2.5, thickness_1=0.12, glass_1="N-BK7"),
+                                          dict(cemented=True)], ids=["singlet", "doublet"])
+def test_trace_builds_the_lens_from_its_prescription_and_transform(addon, scene, prescription):
+    from core.elements import Lens, paraxial
+    from core.sources import CollimatedSource
+
+    scene.cursor.location = (0.0, 0.0, 3.0)
+    bpy.ops.odak.add_source(kind="COLLIMATED", rays=2000, wavelength=587.6)
+    source = bpy.context.object
+    source.odak.beam_size = (0.6, 0.6)
+    scene.cursor.location = (0.0, 0.0, 1.0)
+    assert bpy.ops.odak.add_lens(segments=32, **prescription) == {"FINISHED"}
+    lens = bpy.context.object
+    p = lens.odak_lens
+    cemented = p.cemented
+    # Tilt and scale the lens and the beam together: what the trace reads follows the transform.
+    tilt = mathutils.Matrix.Rotation(0.3, 4, "X") @ mathutils.Matrix.Rotation(-0.2, 4, "Y")
+    for obj in (source, lens):
+        obj.matrix_world = tilt @ obj.matrix_world
+    lens.scale = (1.5, 1.5, 1.5)
+    source.odak.beam_size = (0.9, 0.9)
+    bpy.context.view_layer.update()
+    world = np.array(lens.matrix_world, dtype=np.float64)
+    axis = -world[:3, 2] / np.linalg.norm(world[:3, 2])
+    last = 1.5 * (p.thickness_1 + (p.thickness_2 if cemented else 0.0))
+    focus = world[:3, 3] + (last + 1.5 * p.bfl) * axis
+    scene.cursor.location = tuple(focus)
+    bpy.ops.odak.add_detector(size=(0.06, 0.06), resolution=(24, 24))
+    detector = bpy.context.object
+    detector.matrix_world = mathutils.Matrix.Translation(tuple(focus)) @ tilt.to_3x3().to_4x4()
+    built = addon.reading.core_scene(bpy.context, addon.deps.stack())
+    element = built.scene.elements[0]
+    assert isinstance(element, addon.deps.stack().elements.Lens) and element.name == "Lens"  # the zip's own core
+    assert element.position.numpy() == pytest.approx(world[:3, 3], abs=1e-6)
+    assert element.axis.numpy() == pytest.approx(axis, abs=1e-6)
+    assert element.diameter == pytest.approx(1.5 * p.diameter)
+    assert [1.0 / float(s.curvature) for s in element.lens_surfaces] == pytest.approx([1.5 * r for r in p.radii()], rel=1e-6)
+    assert [g.name for g in element.glasses] == p.glass_names()
+    assert float(paraxial(element)["efl"]) == pytest.approx(1.5 * p.efl, rel=1e-5)
+    # The add-on's trace equals the core's on a lens built directly with that placement.
+    assert bpy.ops.odak.trace() == {"FINISHED"}
+    image = blender.image_pixels(addon.drawing.detector_image(detector))[..., 0]
+    direct = Lens("Lens", [{"radius": 1.5 * r} for r in p.radii()], [1.5 * t for t in p.thicknesses()], p.glass_names(),
+                  1.5 * p.diameter, position=world[:3, 3], axis=axis, up=world[:3, 1])
+    reference = Scene([CollimatedSource(np.array(source.matrix_world)[:3, 3], -np.array(source.matrix_world)[:3, 2],
+                                        size=(0.9, 0.9), rays=2000, wavelength=587.6,
+                                        up=np.array(source.matrix_world)[:3, 1])], [direct],
+                      detector=Detector(focus, axis * -1.0, (0.06, 0.06), (24, 24), up=np.array(detector.matrix_world)[:3, 1]))
+    with torch.no_grad():
+        expected = trace(reference)
+    assert image == pytest.approx(expected.image.numpy(), abs=1e-5 * float(expected.image.max()))
+    # Focused: every ray through the lens lands on the 0.06 x 0.06 detector at the paraxial focus.
+    inside = expected.stats["detected_rays"]
+    assert inside > 1000 and scene.odak.last_detected_rays == inside
+    assert expected.stats["escaped_rays"] + expected.stats["absorbed_rays"] < 2000 - 1000

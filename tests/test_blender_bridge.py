@@ -667,3 +667,195 @@ def test_atomic_save_keeps_the_good_file(tmp_path, scene, monkeypatch):
     assert os.listdir(tmp_path) == ["scene.blend"]
     with pytest.raises(ValueError, match=".blend"):
         blender.save_blend(tmp_path / "scene.txt")
+
+
+# ------------------------------------------------------------------ lenses and stops (element.drawables)
+
+ACHROMAT = dict(radii=(33.3, -22.28, -291.07), thickness=(9.0, 2.5), glass=("N-BAF10", "N-SF6HT"), diameter=25.4)
+N_D = {"N-BAF10": 1.67003, "N-SF6HT": 1.80518}  # n_d of the SCHOTT data sheets
+
+
+def achromat(**changes):
+    from core.elements import Lens
+
+    p = dict(ACHROMAT, **changes)
+    return Lens("achromat", [{"radius": r} for r in p["radii"]], list(p["thickness"]), list(p["glass"]), p["diameter"],
+                position=p.get("position", (0.0, 0.0, 0.0)), axis=p.get("axis", (0.0, 0.0, 1.0)))
+
+
+def sphere_sag(radius, r):
+    """z(r) of a spherical cap with signed radius (float64 NumPy) and dz/dr."""
+    c = 1.0 / radius
+    root = np.sqrt(1.0 - (c * r) ** 2)
+    return c * r * r / (1.0 + root), c * r / root
+
+
+def lens_frame(position, axis, vertices):
+    """(r, z) of world points about a lens axis through `position` (float64)."""
+    axis = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    rel = np.asarray(vertices, np.float64) - position
+    z = rel @ axis
+    r = np.linalg.norm(rel - z[:, None] * axis, axis=1)
+    return r, z, rel, axis
+
+
+def closed_manifold(obj):
+    """Vertices `[V, 3]` and triangles `[F, 3]` of a mesh object, checked to be one closed,
+    consistently oriented manifold: every edge in exactly two faces, once each way."""
+    vertices, loops, _, totals = mesh_arrays(obj)
+    assert (totals == 3).all()
+    faces = loops.reshape(-1, 3).astype(np.int64)
+    directed = np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]))
+    keys, counts = np.unique(directed[:, 0] * len(vertices) + directed[:, 1], return_counts=True)
+    assert (counts == 1).all(), "an edge is used twice the same way (faces flipped or doubled)"
+    reverse = directed[:, 1] * len(vertices) + directed[:, 0]
+    assert np.isin(reverse, keys).all(), "an open edge: the solid is not closed"
+    edges = unique_edges(faces)
+    assert len(obj.data.edges) == len(edges)
+    assert np.array_equal(np.unique(faces), np.arange(len(vertices))), "a loose vertex"
+    assert len(vertices) - len(edges) + len(faces) == 2  # Euler: a sphere's topology
+    return vertices.astype(np.float64), faces
+
+
+def test_weld_merges_coincident_vertices_only(scene):
+    # Two squares sharing an edge, the shared corners given twice: once bit-identical, once one
+    # float64 ulp apart (as a transform can leave them); a third point 1e-6 away stays apart.
+    one = np.nextafter(1.0, 2.0)
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0],
+                         [1, 0, 0], [2, 0, 0], [2, 1, 0], [one, 1, 0], [1 + 1e-6, 0.5, 0]], dtype=np.float64)
+    faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7], [1, 4, 2]])
+    welded, new_faces, inverse, kept = blender.weld(vertices, faces)
+    assert welded.shape == (7, 3) and np.array_equal(inverse, [0, 1, 2, 3, 1, 4, 5, 2, 6])
+    assert np.array_equal(welded, vertices[[0, 1, 2, 3, 5, 6, 8]])  # first of each group, in order
+    assert kept.tolist() == [True, True, True, True, False]  # [1, 4, 2] collapsed onto an edge
+    assert np.array_equal(new_faces, inverse[faces[:4]])
+    same, same_faces, _, _ = blender.weld(vertices[:4], faces[:2])  # nothing to merge: unchanged
+    assert np.array_equal(same, vertices[:4]) and np.array_equal(same_faces, faces[:2])
+    # In Blender: a crease given as two rings with two normals becomes one sharp edge.
+    normals = np.array([[0, 0, 1]] * 4 + [[0, 0.6, 0.8]] * 4 + [[0, 0, 1]], dtype=np.float64)
+    obj = blender.add_mesh(vertices, faces[:4], normals=normals, weld=True)
+    assert len(obj.data.vertices) == 7 and len(obj.data.polygons) == 4  # the unused point stays, loose
+    sharp = attribute(obj.data, "sharp_edge", len(obj.data.edges)).astype(bool)
+    edge_vertices = read(obj.data.edges, "vertices", len(obj.data.edges), 2, np.int32)
+    assert sorted(map(sorted, edge_vertices[sharp].tolist())) == [[1, 2]]
+    corner = read(obj.data.corner_normals, "vector", 12, 3)
+    np.testing.assert_allclose(corner, normals[faces[:4]].reshape(-1, 3) / np.linalg.norm(
+        normals[faces[:4]].reshape(-1, 3), axis=1, keepdims=True), atol=1e-6)
+
+
+def test_lens_is_one_closed_solid_per_glass_on_its_sag_surfaces(scene):
+    from core.elements import Stop
+    from core.scene import Scene
+    from odak_blender import build
+
+    lens = achromat()
+    stop = Stop("stop", [0.0, 0.0, -5.0], [0.0, 0.0, 1.0], diameter=20.0)
+    counts = build.build_scene(Scene([], [lens, stop]))
+    assert counts["elements"] == 2 and counts["objects"] == 3
+    assert sorted(o.name for o in bpy.data.objects) == ["achromat 1", "achromat 2", "stop"]
+    R, segments = 12.7, 256
+    vertex_z = (0.0, 9.0, 11.5)
+    scale = np.finfo(np.float32).eps * 16.0  # four float32 ulps of the largest coordinates (~13)
+    for j, obj in enumerate((bpy.data.objects["achromat 1"], bpy.data.objects["achromat 2"])):
+        assert obj["odak_element"] == "achromat"
+        # Its own glass, at the d line.
+        material = obj.data.materials[0]
+        assert len(obj.data.materials) == 1 and material["odak_kind"] == "glass"
+        assert blender.ior_of(material) == pytest.approx(N_D[ACHROMAT["glass"][j]], abs=2e-5)
+        vertices, faces = closed_manifold(obj)
+        r, z, _, _ = lens_frame((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), vertices)
+        front, front_slope = sphere_sag(ACHROMAT["radii"][j], r)
+        back, back_slope = sphere_sag(ACHROMAT["radii"][j + 1], r)
+        front, back = front + vertex_z[j], back + vertex_z[j + 1]
+        # Every vertex on one of its two sag surfaces (or on the edge between their rims), to float32 precision.
+        on_front, on_back = np.abs(z - front) <= scale, np.abs(z - back) <= scale
+        rim = np.abs(r - R) <= scale
+        assert (on_front | on_back | (rim & (z >= front - scale) & (z <= back + scale))).all()
+        assert on_front.sum() == on_back.sum() == 255 * segments + 1  # 255 rings and the vertex each
+        assert rim.sum() == 2 * segments and (rim & on_front).sum() == (rim & on_back).sum() == segments
+        # The silhouette seen along the axis: the rim polygon, inside the true circle by R (1 - cos(pi / 256)).
+        assert r.max() == pytest.approx(R, abs=scale)
+        angle = np.sort(np.arctan2(vertices[rim & on_front, 1], vertices[rim & on_front, 0]))
+        np.testing.assert_allclose(np.diff(angle), 2 * np.pi / segments, atol=1e-5)
+        deviation = R - R * np.cos(np.pi / segments)
+        assert deviation < 1e-3 * 2 * R and deviation == pytest.approx(R * (1 - np.cos(np.pi / 256)))
+        # Outward and the right size: the volume (divergence theorem) against the revolved profile's.
+        tri = vertices[faces]
+        volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0
+        radius = np.linspace(0.0, R, 200001)
+        exact = 2 * np.pi * np.trapz(radius * (sphere_sag(ACHROMAT["radii"][j + 1], radius)[0] + vertex_z[j + 1]
+                                               - sphere_sag(ACHROMAT["radii"][j], radius)[0] - vertex_z[j]), radius)
+        assert volume == pytest.approx(exact, rel=3e-4)
+        # Shading: at each face corner the surface's own outward normal; at the rim the crease stays
+        # sharp (the edge band's corners face outward radially, the caps' corners along their surface).
+        corner = read(obj.data.corner_normals, "vector", 3 * len(faces), 3).astype(np.float64)
+        band = rim[faces].all(axis=1)
+        cap_front = ~band & on_front[faces].all(axis=1)
+        cap_back = ~band & ~cap_front
+        assert band.sum() == 2 * segments and cap_front.sum() + cap_back.sum() == len(faces) - 2 * segments
+        corner_r = r[faces].reshape(-1)
+        radial = vertices[faces].reshape(-1, 3) * [1.0, 1.0, 0.0] / np.maximum(corner_r, 1e-12)[:, None]
+        slope_f, slope_b = front_slope[faces].reshape(-1), back_slope[faces].reshape(-1)
+        n_front = np.concatenate((slope_f[:, None] * radial[:, :2], -np.ones((len(slope_f), 1))), 1)
+        n_back = np.concatenate((-slope_b[:, None] * radial[:, :2], np.ones((len(slope_b), 1))), 1)
+        expected = np.where(np.repeat(band, 3)[:, None], radial,
+                            np.where(np.repeat(cap_front, 3)[:, None], n_front, n_back))
+        expected /= np.linalg.norm(expected, axis=1, keepdims=True)
+        np.testing.assert_allclose(corner, expected, atol=1e-5)
+        assert obj.data.polygons[0].use_smooth
+        sharp = attribute(obj.data, "sharp_edge", len(obj.data.edges)).astype(bool)
+        edge_vertices = read(obj.data.edges, "vertices", len(obj.data.edges), 2, np.int32)
+        assert sharp.sum() == 2 * segments and rim[edge_vertices[sharp]].all()
+    stop_obj = bpy.data.objects["stop"]
+    material = stop_obj.data.materials[0]
+    assert material["odak_kind"] == "diffuse" and blender.ior_of(material) is None
+    assert tuple(material.node_tree.nodes["Diffuse BSDF"].inputs["Color"].default_value)[:3] == pytest.approx((0.05,) * 3)
+    vertices, _, _, _ = mesh_arrays(stop_obj)
+    np.testing.assert_allclose(vertices[:, 2], -5.0)
+    ring = np.sort(np.unique(np.round(np.hypot(vertices[:, 0], vertices[:, 1]), 4)))
+    np.testing.assert_allclose(ring, [10.0, 20.0], atol=1e-4)  # the opening, and the ring out to twice it
+
+
+def test_lens_mesh_agrees_with_the_core_lens_under_blender_ray_casts(scene):
+    from mathutils.bvhtree import BVHTree
+
+    position, axis = np.array([3.0, -2.0, 1.0]), np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+    lens = achromat(position=tuple(position), axis=tuple(axis)).to(torch.float64)
+    segments = 96
+    pieces = blender.add_element(lens, detail=segments)
+    assert [o.name for o in pieces] == ["achromat 1", "achromat 2"]
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    trees = [BVHTree.FromObject(o, depsgraph) for o in pieces]
+    vertices = [mesh_arrays(o)[0].astype(np.float64) for o in pieces]
+    for j, v in enumerate(vertices):  # on the sag surfaces in the tilted frame too
+        r, z, _, _ = lens_frame(position, axis, v)
+        inner = r < 12.7 - 1e-4
+        front = sphere_sag(ACHROMAT["radii"][j], r)[0] + (0.0, 9.0)[j]
+        back = sphere_sag(ACHROMAT["radii"][j + 1], r)[0] + (9.0, 11.5)[j]
+        assert (np.minimum(np.abs(z - front), np.abs(z - back))[inner] < 1e-5).all()
+    # Rays from in front, from behind, and from the side onto each piece's edge, in lens coordinates.
+    generator = np.random.default_rng(7)
+    u = np.cross(axis, [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(axis, u)
+    count = 40
+    radius, phi = 9.0 * np.sqrt(generator.uniform(size=count)), generator.uniform(0, 2 * np.pi, count)
+    tilt = np.clip(generator.normal(scale=0.03, size=(count, 2)), -0.06, 0.06)
+    cases = []
+    for side, start, piece, surface in ((1.0, -20.0, 0, 0), (-1.0, 40.0, 1, 2)):
+        origin = position + start * axis + (radius * np.cos(phi))[:, None] * u + (radius * np.sin(phi))[:, None] * w
+        direction = side * axis + tilt[:, :1] * u + tilt[:, 1:] * w
+        cases.append((origin, direction / np.linalg.norm(direction, axis=1, keepdims=True), piece, surface))
+    for piece, height in ((0, 3.8), (1, 10.0)):
+        outward = np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * w
+        cases.append((position + height * axis + 30.0 * outward, -outward, piece, 3))
+    for origin, direction, piece, surface in cases:
+        hit = lens.intersect(core.Rays(torch.as_tensor(origin), torch.as_tensor(direction)))
+        assert hit.mask.all() and (hit.index == surface).all()
+        for k in range(count):
+            location, normal, _, distance = trees[piece].ray_cast(mathutils.Vector(origin[k]), mathutils.Vector(direction[k]))
+            assert location is not None, (surface, k)
+            # The polygons lie inside the smooth surface by at most its chord error (~ R (1 - cos(pi / 96)) at the rim).
+            assert distance == pytest.approx(float(hit.t[k]), abs=8e-3), (surface, k)
+            # Blender's face normal faces the ray (outward); the core's sag normals face -axis.
+            assert np.dot(normal, direction[k]) < 0 and abs(float(np.dot(normal, hit.normal[k].numpy()))) > 0.99

@@ -60,8 +60,12 @@ def test_trace_needs_no_blender_and_scenes_lists_the_builtin(tmp_path):
     done = cli("trace", "--out", str(tmp_path), "--rays", "1000")
     assert done.returncode == 0, done.stderr
     assert (tmp_path / "summary.json").exists() and not (tmp_path / "render.png").exists()
+    with open(tmp_path / "summary.json") as stream:
+        summary = json.load(stream)
+    assert summary["lenses"] == {} and summary["spots"] == {} and "lenses" not in done.stdout
     listing = cli("scenes")
     assert listing.returncode == 0 and listing.stdout.startswith("default")
+    assert [line.split()[0] for line in listing.stdout.splitlines()] == ["default", "achromat"]
     helped = cli("render", "--help")
     for option in ("--out", "--samples", "--resolution", "--draw-rays", "--rays"):
         assert option in helped.stdout
@@ -108,3 +112,56 @@ def test_bad_command_line_values_are_refused():
     assert done.returncode == 2 and "WIDTHxHEIGHT" in done.stderr
     done = cli("trace", "--rays", "0")
     assert done.returncode == 2 and "positive integer" in done.stderr
+
+
+def test_achromat_prints_its_first_order_properties_and_renders(tmp_path):
+    import tomllib
+
+    from core.elements import Lens, paraxial
+    from odak_blender import pipeline
+
+    done = cli("trace", "achromat", "--out", str(tmp_path / "trace"))
+    assert done.returncode == 0, done.stderr
+    with open(tmp_path / "trace" / "summary.json") as stream:
+        summary = json.load(stream)
+    # The lens's first-order properties at 587.6 nm, printed and in the summary: the core's paraxial trace.
+    with open(pipeline.builtin_scenes()["achromat"], "rb") as stream:
+        scene = tomllib.load(stream)
+    table = next(e for e in scene["element"] if e["shape"] == "lens")
+    lens = Lens(table["name"], table["surfaces"], table["thickness"], table["glass"], table["diameter"])
+    expected = {k: float(v) for k, v in paraxial(lens).items()}
+    first = summary["lenses"]["achromat"]
+    assert sorted(first) == ["bfl", "efl", "f_number", "ffl"]
+    for key in first:
+        assert first[key] == pytest.approx(expected[key], rel=1e-9), key
+    assert 49.0 < first["efl"] < 51.0 and first["f_number"] == pytest.approx(first["efl"] / 25.4)
+    assert f"achromat: EFL {first['efl']:.6g}, BFL {first['bfl']:.6g}, FFL {first['ffl']:.6g}, f/{first['f_number']:.4g}" in done.stdout
+    # The detector sits at the paraxial focus (the last vertex plus the back focal distance) and catches every
+    # ray the stop lets through: a spot of some 35 um RMS at each of the three wavelengths, centred.
+    assert scene["detector"]["center"][2] == pytest.approx(sum(table["thickness"]) + first["bfl"], abs=1e-4)
+    stats = summary["stats"]
+    assert stats["escaped_rays"] == 0 and stats["lost_rays"] == 0 and stats["detected_rays"] > 0.75 * stats["rays"]
+    spots = summary["spots"]
+    assert sorted(spots, key=float) == ["486.1", "587.6", "656.3"]
+    for wavelength, found in spots.items():
+        assert 0.02 < found["rms_radius"] < 0.05, wavelength
+        assert np.hypot(*found["centroid"]) < 1e-4
+        assert found["power"] == pytest.approx(stats["detected_power"] / 3, rel=1e-4)
+    assert "spots" in done.stdout and "RMS radius 486.1 nm" in done.stdout
+    out = tmp_path / "render"
+    done = cli("render", "achromat", "--out", str(out), "--samples", "2", "--resolution", "96x72", "--rays", "400",
+               "--draw-rays", "30")
+    assert done.returncode == 0, done.stderr
+    assert read_png(out / "render.png").shape[:2] == (72, 96) and read_png(out / "render.png").std() > 0
+    with open(out / "summary.json") as stream:
+        assert json.load(stream)["lenses"]["achromat"] == pytest.approx(first)
+    check = subprocess.run([sys.executable, "-c", (
+        "import bpy, sys; bpy.ops.wm.open_mainfile(filepath=sys.argv[1]); "
+        "print(sorted((o.name, o.type, [m.name for m in getattr(o.data, 'materials', [])]) for o in bpy.data.objects))"),
+        str(out / "scene.blend")], capture_output=True, text=True, timeout=300)
+    objects = eval(check.stdout.strip().splitlines()[-1])
+    assert [(name, kind) for name, kind, _ in objects] == sorted([
+        ("achromat 1", "MESH"), ("achromat 2", "MESH"), ("stop", "MESH"), ("bench", "MESH"), ("detector", "MESH"),
+        ("rays", "CURVES"), ("camera", "CAMERA"), ("sun", "LIGHT"), ("area", "LIGHT")])
+    materials = {name: m for name, _, m in objects}
+    assert materials["achromat 1"] == ["achromat 1 material"] and materials["achromat 2"] == ["achromat 2 material"]

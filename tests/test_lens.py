@@ -268,7 +268,7 @@ def test_spot_size_gradients_match_finite_differences_with_rays_missing_the_aper
     r1 = torch.tensor(50.0, dtype=F64, requires_grad=True)
     k1 = torch.tensor(-0.3, dtype=F64, requires_grad=True)
     spot = spot_core(r1, k1, heights, z_det)
-    assert float(spot) == pytest.approx(spot_reference(50.0, -0.3, heights, z_det), rel=1e-12)
+    assert float(spot.detach()) == pytest.approx(spot_reference(50.0, -0.3, heights, z_det), rel=1e-12)
     g_r, g_k = torch.autograd.grad(spot, [r1, k1])
     assert torch.isfinite(g_r) and torch.isfinite(g_k)
     h = 1e-3

@@ -144,15 +144,148 @@ def add_ray_paths(paths, name="ray paths", color_by="power", **options):
 
 # --- meshes -------------------------------------------------------------------------------
 
+def weld(vertices, faces, tolerance=None):
+    """Merge coincident vertices of an indexed mesh (NumPy, nothing in Blender).
+
+    vertices `[V, 3]`, faces `[F, 3]`. Two vertices are one when each of their coordinates
+    agrees within `tolerance` (default 1e-9 of the largest coordinate, at least 1e-9: far
+    below float32's resolution, far above float64 rounding). Returns `(vertices [U, 3]
+    float64, faces [F', 3] int64, inverse [V] (the new index of each old vertex), kept [F]
+    bool (faces that did not collapse onto an edge or a point))`. The first vertex of each
+    group is kept, in order of first appearance: a mesh without duplicates comes back
+    unchanged."""
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if v.shape[0] == 0:
+        return v, f, np.zeros(0, dtype=np.int64), np.ones(f.shape[0], dtype=bool)
+    if tolerance is None:
+        tolerance = 1e-9 * max(1.0, float(np.abs(v).max()))
+    # Each coordinate on its own: sorted values closer than the tolerance form one run, and
+    # every value of a run becomes its first (no grid, so no pair straddles a cell boundary).
+    snapped = np.empty_like(v)
+    for axis in range(3):
+        order = np.argsort(v[:, axis])
+        values = v[order, axis]
+        starts = np.concatenate(([True], np.diff(values) > tolerance))
+        snapped[order, axis] = values[starts][np.cumsum(starts) - 1]
+    _, first, inverse = np.unique(snapped, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    order = np.argsort(first, kind="stable")  # groups in order of first appearance
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    inverse = rank[inverse]
+    welded = inverse[f]
+    kept = (welded[:, 0] != welded[:, 1]) & (welded[:, 1] != welded[:, 2]) & (welded[:, 0] != welded[:, 2])
+    return v[first[order]], welded[kept], inverse, kept
+
+
+def _edge_keys(pairs, count):
+    """One int64 per undirected edge (vertex pairs `[E, 2]`, either order)."""
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    return np.minimum(pairs[:, 0], pairs[:, 1]) * count + np.maximum(pairs[:, 0], pairs[:, 1])
+
+
+def _face_edges(faces):
+    return np.concatenate((faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]))
+
+
+def _prepare(vertices, faces, normals=None, weld_vertices=False, name="vertices"):
+    """Checked arrays for one mesh: `(vertices [V, 3] float64, faces [F, 3] int64, corner
+    normals [3 F, 3] float32 or None, sharp edges [S, 2] (vertex pairs) or None)`.
+
+    With `weld_vertices`, coincident vertices are merged (`weld`); per-vertex `normals`
+    become per-corner normals taken before the merge, so that a crease (a point given
+    twice with two normals) stays sharp, and the edges along it (open edges of the input
+    that the merge closed) are returned as sharp edges."""
+    vertices = array(vertices, name, (None, 3), np.float64)
+    faces = array(faces, "faces", (None, 3), np.int64)
+    if faces.size and (faces.min() < 0 or faces.max() >= vertices.shape[0]):
+        raise ValueError(f"faces: expected vertex indices in 0..{vertices.shape[0] - 1}, got {faces.min()}..{faces.max()}")
+    if normals is not None:
+        normals = array(normals, "normals", (vertices.shape[0], 3), np.float64)
+    corners = None if normals is None else normals[faces].reshape(-1, 3)
+    sharp = None
+    if weld_vertices and vertices.shape[0]:
+        original = faces
+        vertices, faces, inverse, kept = weld(vertices, faces)
+        if corners is not None:
+            corners = corners.reshape(-1, 3, 3)[kept].reshape(-1, 3)
+            # Open edges of the input (used by one face) that the merge closed: the creases.
+            before = _edge_keys(_face_edges(original[kept]), len(inverse))
+            keys, counts = np.unique(before, return_counts=True)
+            open_edges = np.stack((keys // len(inverse), keys % len(inverse)), 1)[counts == 1]
+            merged = inverse[open_edges]
+            after = _edge_keys(_face_edges(faces), vertices.shape[0])
+            closed, closed_counts = np.unique(after, return_counts=True)
+            candidate = _edge_keys(merged, vertices.shape[0])
+            interior = np.isin(candidate, closed[closed_counts >= 2])
+            sharp = np.unique(np.sort(merged[interior], axis=1), axis=0)
+    if corners is not None:
+        length = np.linalg.norm(corners, axis=1, keepdims=True)
+        if not (length > 0).all():
+            raise ValueError("normals: expected non-zero normals at every vertex of a face")
+        corners = (corners / length).astype(np.float32)
+    return vertices, faces, corners, sharp
+
+
+# Blender 5.0 stores 'free' custom normals: a float vector per face corner in the attribute
+# 'custom_normal', used as given (earlier versions encode them in 16-bit angles, to ~1e-4).
+FREE_NORMALS = bpy.app.version >= (5, 0, 0)
+
+
+def _set_corner_normals(mesh, corners, sharp=None):
+    """Smooth shading with `corners` `[3 F, 3]` as the custom normal of each face corner;
+    `sharp` `[S, 2]` vertex pairs: edges marked sharp (the creases)."""
+    mesh.polygons.foreach_set("use_smooth", np.ones(len(mesh.polygons), dtype=bool))
+    if sharp is not None and len(sharp):
+        count = len(mesh.vertices)
+        edges = np.empty(len(mesh.edges) * 2, dtype=np.int32)
+        mesh.edges.foreach_get("vertices", edges)
+        flags = np.isin(_edge_keys(edges, count), _edge_keys(sharp, count))
+        attribute = mesh.attributes.get("sharp_edge") or mesh.attributes.new("sharp_edge", "BOOLEAN", "EDGE")
+        attribute.data.foreach_set("value", flags)
+    if FREE_NORMALS:
+        existing = mesh.attributes.get("custom_normal")
+        if existing is not None:
+            mesh.attributes.remove(existing)
+        mesh.attributes.new("custom_normal", "FLOAT_VECTOR", "CORNER").data.foreach_set("vector", corners.reshape(-1))
+    else:
+        mesh.normals_split_custom_set(corners)
+    mesh.update()
+
+
+def _mesh_datablock(name, vertices, faces, corners=None, sharp=None, material_index=None):
+    vertices = np.ascontiguousarray(vertices, dtype=np.float32)
+    faces = np.ascontiguousarray(faces, dtype=np.int32)
+    mesh = bpy.data.meshes.new(name)
+    mesh.vertices.add(vertices.shape[0])
+    mesh.vertices.foreach_set("co", vertices.reshape(-1))
+    mesh.loops.add(faces.size)
+    mesh.loops.foreach_set("vertex_index", faces.reshape(-1))
+    mesh.polygons.add(faces.shape[0])
+    mesh.polygons.foreach_set("loop_start", np.arange(0, faces.size, 3, dtype=np.int32))
+    if material_index is not None:
+        mesh.polygons.foreach_set("material_index", np.ascontiguousarray(material_index, dtype=np.int32))
+    mesh.update(calc_edges=True)
+    if corners is not None:
+        _set_corner_normals(mesh, corners, sharp)
+    return mesh
+
+
 def add_mesh(vertices, faces=None, name="mesh", material=None, normals=None, weld=False, collection=None):
     """A mesh object from triangles.
 
     vertices `[V, 3]` with faces `[F, 3]` (vertex indices, counter-clockwise seen from the
     side the normal points to: Blender's face normals follow the right-hand rule, as the
-    core's do), or a triangle soup `[T, 3, 3]` with faces None (weld=True merges
-    bit-identical vertices). normals: optional `[V, 3]` vertex normals, set as custom
-    normals with smooth shading. material: a bpy Material. Returns the object (type 'MESH').
+    core's do), or a triangle soup `[T, 3, 3]` with faces None. weld: merge coincident
+    vertices (a soup: bit-identical corners; indexed: within `weld()`'s tolerance, a
+    closed solid drawn with its creases doubled becomes one closed manifold). normals:
+    optional `[V, 3]` vertex normals, set as each face corner's custom normal with smooth
+    shading (taken before welding: a vertex given twice with two normals is a sharp
+    crease, and its edges are marked sharp). material: a bpy Material. Returns the object
+    (type 'MESH').
     """
+    sharp = None
     if faces is None:
         soup = array(vertices, "vertices", (None, 3, 3))
         vertices = soup.reshape(-1, 3)
@@ -161,26 +294,12 @@ def add_mesh(vertices, faces=None, name="mesh", material=None, normals=None, wel
             faces = inverse.reshape(-1, 3).astype(np.int32)
         else:
             faces = np.arange(vertices.shape[0], dtype=np.int32).reshape(-1, 3)
-        vertices = np.ascontiguousarray(vertices, dtype=np.float32)
+        corners = None
+        if normals is not None:
+            raise ValueError("normals: give normals with indexed vertices and faces, not with a triangle soup")
     else:
-        vertices = array(vertices, "vertices", (None, 3))
-        faces = array(faces, "faces", (None, 3), np.int64)
-        if faces.size and (faces.min() < 0 or faces.max() >= vertices.shape[0]):
-            raise ValueError(f"faces: expected vertex indices in 0..{vertices.shape[0] - 1}, got {faces.min()}..{faces.max()}")
-        faces = faces.astype(np.int32)
-    if normals is not None:
-        normals = array(normals, "normals", (vertices.shape[0], 3))
-    mesh = bpy.data.meshes.new(name)
-    mesh.vertices.add(vertices.shape[0])
-    mesh.vertices.foreach_set("co", vertices.reshape(-1))
-    mesh.loops.add(faces.size)
-    mesh.loops.foreach_set("vertex_index", faces.reshape(-1))
-    mesh.polygons.add(faces.shape[0])
-    mesh.polygons.foreach_set("loop_start", np.arange(0, faces.size, 3, dtype=np.int32))
-    mesh.update(calc_edges=True)
-    if normals is not None:
-        mesh.polygons.foreach_set("use_smooth", np.ones(faces.shape[0], dtype=bool))
-        mesh.normals_split_custom_set_from_vertices(normals)
+        vertices, faces, corners, sharp = _prepare(vertices, faces, normals, weld)
+    mesh = _mesh_datablock(name, vertices, faces, corners, sharp)
     if material is not None:
         mesh.materials.append(material)
     return new_object(name, mesh, collection, kind="mesh")
@@ -284,14 +403,59 @@ def add_planar_mesh(surface, name="planar mesh", material=None, collection=None)
     return obj
 
 
-def add_tessellated(surface, name="surface", material=None, collection=None, detail=None):
-    """Any core surface (anything with `tessellate(detail) -> (vertices, faces, normals)`)
-    as a mesh object: smooth shading from its normals where it gives them (curved
-    surfaces), flat faces otherwise. `obj['odak_kind']` is the surface's `kind`."""
-    vertices, faces, normals = surface.tessellate(detail)
-    obj = add_mesh(vertices, faces, name=name, material=material, normals=normals, collection=collection)
-    obj["odak_kind"] = getattr(surface, "kind", type(surface).__name__.lower())
+def _tessellation(drawn, detail=None):
+    """`(vertices, faces, normals)` of a core surface (its `tessellate(detail)`) or of a
+    `core.surfaces.Tessellation` (or any `(vertices, faces, normals)` triple) as given."""
+    tessellate = getattr(drawn, "tessellate", None)
+    vertices, faces, normals = tessellate(detail) if callable(tessellate) else drawn
+    return vertices, faces, normals
+
+
+def add_tessellated(surface, name="surface", material=None, collection=None, detail=None, kind=None):
+    """A core surface (anything with `tessellate(detail) -> Tessellation`) or a
+    `Tessellation` itself (what `element.drawables()` gives) as one mesh object: coincident
+    vertices welded, so a closed solid is a closed manifold; smooth shading from its
+    normals where it gives them, with the creases (a vertex given twice, with two normals)
+    kept sharp; flat faces where it gives none. `obj['odak_kind']` is `kind`, else the
+    surface's `kind`, else 'tessellation'. Returns the object."""
+    vertices, faces, normals = _tessellation(surface, detail)
+    obj = add_mesh(vertices, faces, name=name, material=material, normals=normals, weld=True, collection=collection)
+    obj["odak_kind"] = kind or getattr(surface, "kind", None) or (
+        "tessellation" if not callable(getattr(surface, "tessellate", None)) else type(surface).__name__.lower())
     return obj
+
+
+def add_pieces(pieces, name="pieces", collection=None, kind="pieces"):
+    """Several tessellations as one mesh object, each piece welded on its own (pieces that
+    touch, like the two glasses of a cemented doublet, stay separate closed solids) with
+    its own material slot. pieces: `[(material or None, Tessellation or core surface)]`.
+    Returns the object; face `i` of piece `k` has `material_index` k."""
+    parts = []
+    for k, (material, drawn) in enumerate(pieces):
+        vertices, faces, normals = _tessellation(drawn)
+        parts.append(_prepare(vertices, faces, normals, True, name=f"pieces[{k}].vertices"))
+    if not parts:
+        raise ValueError("pieces: expected at least one (material, tessellation) pair")
+    offsets = np.cumsum([0] + [p[0].shape[0] for p in parts])[:-1]
+    corners = None
+    if any(p[2] is not None for p in parts):  # a flat piece among smooth ones: its faces' own normals
+        corners = np.concatenate([c if c is not None else _flat_corners(v, f) for v, f, c, _ in parts])
+    sharp = [s + o for (_, _, _, s), o in zip(parts, offsets) if s is not None]
+    mesh = _mesh_datablock(name, np.concatenate([p[0] for p in parts]),
+                           np.concatenate([p[1] + o for p, o in zip(parts, offsets)]), corners,
+                           np.concatenate(sharp) if sharp else None,
+                           np.concatenate([np.full(len(p[1]), k, dtype=np.int32) for k, p in enumerate(parts)]))
+    for material, _ in pieces:
+        mesh.materials.append(material)
+    return new_object(name, mesh, collection, kind=kind)
+
+
+def _flat_corners(vertices, faces):
+    """Each face's own unit normal at its three corners `[3 F, 3]` (float32)."""
+    tri = vertices[faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    return np.repeat(n, 3, axis=0).astype(np.float32)
 
 
 # --- points --------------------------------------------------------------------------------
