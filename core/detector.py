@@ -14,6 +14,8 @@ class Detector(Surface):
     points to (normal +z, up +y: x to the right, y up, as a camera looking down -z).
     """
 
+    kind = "detector"
+
     def __init__(self, center, normal, size, resolution, up=None):
         self.center = _checks.points(_checks.geometry(center, "center"), "center")[0]
         normal = _checks.points(normal, "normal", like=self.center)[0]

@@ -35,6 +35,7 @@ class Surface:
     """
 
     smooth = True  # drawn with smooth normals (False: flat faces)
+    kind = "surface"  # the name the Blender bridge gives its objects' odak_kind
 
     def intersect(self, rays, leaving=None) -> Hit:
         raise NotImplementedError

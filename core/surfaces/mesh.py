@@ -68,6 +68,8 @@ class Mesh(Surface):
     the side that normal points to (back faces are hits too).
     """
 
+    kind = "mesh"
+
     def __init__(self, vertices, faces=None, backend="auto"):
         self.soup = None
         if faces is None:

@@ -16,6 +16,7 @@ class Plane(Surface):
     """
 
     smooth = False
+    kind = "plane"
 
     def __init__(self, point, normal, aperture=None, up=None):
         self.point = _checks.points(_checks.geometry(point, "point"), "point")[0]

@@ -10,6 +10,7 @@ class Sphere(Surface):
     """A sphere; `center` `[3]`, `radius` a number > 0 or 0-d tensor (both may require grad).
     Normals point outward; `front` is true for rays that enter it."""
 
+    kind = "sphere"
     convex = True  # a ray leaving it outward never meets it again
 
     def __init__(self, center, radius):

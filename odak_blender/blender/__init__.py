@@ -34,9 +34,12 @@ def add_surface(surface, name=None, material=None, collection=None, detail=None)
     """Any core surface as a Blender mesh object, drawn from its own `tessellate(detail)`:
     smooth shading where the surface is smooth. `detail` goes to `tessellate` (for an
     infinite plane the square's side; for a sphere the icosphere level). Returns the object."""
-    if not callable(getattr(surface, "tessellate", None)):
-        raise TypeError(f"surface: expected a core surface (with tessellate()), got {type(surface).__name__}")
-    return add_tessellated(surface, name=name or getattr(surface, "kind", "surface"), material=material,
+    from core.raytracing import planar_mesh
+    from core.surfaces import Surface
+
+    if not isinstance(surface, (Surface, planar_mesh)):
+        raise TypeError(f"surface: expected a core surface (core.surfaces.Surface) or a planar_mesh, got {type(surface).__name__}")
+    return add_tessellated(surface, name=name or surface.kind, material=material,
                            collection=collection, detail=detail)
 
 

@@ -307,7 +307,9 @@ def add_mesh(vertices, faces=None, name="mesh", material=None, normals=None, wel
 
 def _spheres(sphere):
     """Centres `[m, 3]` and radii `[m]` from a core.Sphere or Odak's `[4]` / `[m, 4]`."""
-    if hasattr(sphere, "center") and hasattr(sphere, "radius"):
+    from core.surfaces import Sphere
+
+    if isinstance(sphere, Sphere):
         center = sphere.center.detach().reshape(1, 3)
         radius = torch.as_tensor(sphere.radius).detach().reshape(1)
         return center.double().cpu(), radius.to(center).double().cpu()
@@ -384,8 +386,10 @@ def add_plane(point, normal=None, size=1.0, name="plane", material=None, up=None
     The rectangle is centred at the point, its face normal along the plane's normal, its
     edges along the core's detector frame (`up` hint as there). Returns the object.
     """
+    from core.surfaces import Plane
+
     if normal is None:
-        if not hasattr(point, "normal"):
+        if not isinstance(point, Plane):
             raise ValueError("normal: expected a normal [3] (or a core.Plane as point), got None")
         point, normal = point.point.detach(), point.normal.detach()
     return _quad_object(name, rectangle(point, normal, size, up), material, collection, "plane")
@@ -406,8 +410,9 @@ def add_planar_mesh(surface, name="planar mesh", material=None, collection=None)
 def _tessellation(drawn, detail=None):
     """`(vertices, faces, normals)` of a core surface (its `tessellate(detail)`) or of a
     `core.surfaces.Tessellation` (or any `(vertices, faces, normals)` triple) as given."""
-    tessellate = getattr(drawn, "tessellate", None)
-    vertices, faces, normals = tessellate(detail) if callable(tessellate) else drawn
+    from core.surfaces import Tessellation
+
+    vertices, faces, normals = drawn if isinstance(drawn, (Tessellation, tuple)) else drawn.tessellate(detail)
     return vertices, faces, normals
 
 
@@ -420,8 +425,9 @@ def add_tessellated(surface, name="surface", material=None, collection=None, det
     surface's `kind`, else 'tessellation'. Returns the object."""
     vertices, faces, normals = _tessellation(surface, detail)
     obj = add_mesh(vertices, faces, name=name, material=material, normals=normals, weld=True, collection=collection)
-    obj["odak_kind"] = kind or getattr(surface, "kind", None) or (
-        "tessellation" if not callable(getattr(surface, "tessellate", None)) else type(surface).__name__.lower())
+    from core.surfaces import Tessellation
+
+    obj["odak_kind"] = kind or ("tessellation" if isinstance(surface, (Tessellation, tuple)) else surface.kind)
     return obj
 
 

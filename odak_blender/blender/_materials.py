@@ -18,7 +18,9 @@ def _node_tree(name):
 
 def _ior_value(ior, wavelength):
     """A number from a number, a 0-d tensor or a core material (`Constant`, `Glass`)."""
-    if hasattr(ior, "index"):
+    from core.materials import Constant, Glass
+
+    if isinstance(ior, (Constant, Glass)):
         ior = ior.index(wavelength)
     ior = float(ior)
     if not ior > 0:
