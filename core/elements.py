@@ -348,14 +348,19 @@ class Lens(Element):
         forward = hit.front
         into = torch.where(forward, media[j + 1], media[j])
         direction, reflected = refract_rows(bounce, rows, hit.normal, bounce.index(rows), bounce.index(rows, into))
+        go = forward & ~reflected & (j == 0)
+        onward = N > 1 and bool(go.any())
+        if onward and bool(go.all()):  # the common case: every ray entered through the front
+            self._onward(bounce, rows, hit.point, direction)
+            return
         medium = torch.where(reflected, bounce.medium.index_select(0, rows), into)
         bounce.set(rows, direction=direction, medium=medium, leaving=j)
-        go = forward & ~reflected & (j == 0)
-        if N > 1 and bool(go.any()):
+        if onward:
             self._onward(bounce, rows[go], hit.point[go], direction[go])
 
     def _onward(self, bounce, rows, point, direction):
-        """Sequential tracing from surface 0 (rays just refracted forward into gap 1).
+        """Sequential tracing from surface 0 (rays just refracted forward into gap 1, their
+        new state not yet written).
 
         At each step the ray, on surface j inside the aperture, is checked not to meet
         surface j again, then meets surface j + 1: inside the aperture, the segment stays
@@ -363,9 +368,9 @@ class Lens(Element):
         is the nearest. A ray leaving surface j forward can meet it again only where the
         side it enters is the convex one (curvature > 0: the other root of its quadric is
         checked; an asphere is searched again). Rays that fail a check, reflect (total
-        internal or Fresnel) or miss are left in the state written so far for the tracer's
-        next bounce. The work is done on column tensors (x, y, z apart), a few dozen
-        elementwise operations per surface."""
+        internal or Fresnel) or miss are handed back to the tracer in the state they
+        reached. The work is done on column tensors (x, y, z apart), a few dozen
+        elementwise operations per surface, and each ray's state is written once."""
         N = len(self.lens_surfaces)
         first = self.lens_surfaces[0]
         tracer = bounce.tracer
@@ -374,29 +379,50 @@ class Lens(Element):
         x, y, z = o.unbind(-1)
         L, M, Nz = d.unbind(-1)
         R2 = (self.diameter / 2) ** 2
+        # Indices of refraction: numbers where every ray sees the same (no dispersion, or one
+        # wavelength), else per ray from the trace's table.
+        per_ray = tracer.per_ray_index()
+        wl = tracer.wavelength_rows(rows) if per_ray else None
+
+        def n_of(medium, wl):
+            return tracer.n_table[medium].index_select(0, wl) if per_ray else tracer.n_scalar(medium)
+
+        def hand_back(keep_mask, j):
+            """Write the state of the rows not in `keep_mask` (on surface j, refracted into
+            gap j + 1) and keep the others."""
+            nonlocal rows, x, y, z, L, M, Nz, wl
+            if keep_mask is None or bool(keep_mask.all()):
+                return
+            out = (~keep_mask).nonzero().squeeze(1)
+            self._write(bounce, rows.index_select(0, out), first, *(v.index_select(0, out) for v in (x, y, z, L, M, Nz)),
+                        self.media[j + 1], j)
+            keep = keep_mask.nonzero().squeeze(1)
+            rows, x, y, z, L, M, Nz = (v.index_select(0, keep) for v in (rows, x, y, z, L, M, Nz))
+            if wl is not None:
+                wl = wl.index_select(0, keep)
+
         for j in range(N):
             s = self.lens_surfaces[j]
-            vz = vt[j]
             c, k = s.curvature, s.conic
             # 1. Not again on surface j.
             again = None
             if s.aspheric_terms:
-                _, again = s.local_intersect(torch.stack((x, y, z - vz), -1), torch.stack((L, M, Nz), -1),
+                _, again = s.local_intersect(torch.stack((x, y, z - vt[j]), -1), torch.stack((L, M, Nz), -1),
                                              torch.ones_like(rows, dtype=torch.bool))
             elif float(c.detach()) > 0:
-                zz = z - vz
+                zz = z - vt[j]
                 ck = c * (1.0 + k)
                 G = Nz - torch.addcmul(c * torch.addcmul(x * L, y, M), ck * zz, Nz)
                 H = torch.addcmul(c * torch.addcmul(L * L, M, M), ck * Nz, Nz)
-                t2 = 2.0 * G / H  # the other root, F ~ 0 on the surface
+                t2 = 2.0 * G / H  # the other root: F ~ 0 on the surface
                 xa, ya, za = torch.addcmul(x, t2, L), torch.addcmul(y, t2, M), torch.addcmul(zz, t2, Nz)
-                again = (t2 > 0) & (1.0 - ck * za >= 0) & (torch.addcmul(xa * xa, ya, ya) <= R2)
-            if again is not None and bool(again.any()):
-                keep = (~again).nonzero().squeeze(1)
-                rows, x, y, z, L, M, Nz = (v.index_select(0, keep) for v in (rows, x, y, z, L, M, Nz))
+                again = (t2 > 0) & (ck * za <= 1.0) & (torch.addcmul(xa * xa, ya, ya) <= R2)
             if j == N - 1:
+                hand_back(None if again is None else ~again, j)
+                self._write(bounce, rows, first, x, y, z, L, M, Nz, self.media[N], j)
                 self._certify_exit(bounce, rows, torch.stack((x, y, z), -1), torch.stack((L, M, Nz), -1))
                 return
+            hand_back(None if again is None else ~again, j)
             if rows.numel() == 0:
                 return
             # 2. The next surface.
@@ -405,7 +431,6 @@ class Lens(Element):
             zz = z - vz1
             if nxt.aspheric_terms:
                 t, ok = nxt.local_intersect(torch.stack((x, y, zz), -1), torch.stack((L, M, Nz), -1))
-                nrm = None
             else:
                 c, k = nxt.curvature, nxt.conic
                 ck = c * (1.0 + k)
@@ -413,71 +438,78 @@ class Lens(Element):
                 G = Nz - torch.addcmul(c * torch.addcmul(x * L, y, M), ck * zz, Nz)
                 H = torch.addcmul(c * torch.addcmul(L * L, M, M), ck * Nz, Nz)
                 disc = torch.addcmul(G * G, H, F, value=-1)
-                q = G + kernels.safe_sqrt(disc).copysign(G)
-                t = kernels.safe_divide(F, q)
+                q = G + disc.clamp(min=torch.finfo(disc.dtype).tiny).sqrt().copysign(G)
+                q = q + (q == 0)  # never 0: t stays finite (and so do its gradients) for the misses
+                t = F / q
                 ok = (disc >= 0) & (t > 0)
             xn, yn, zn = torch.addcmul(x, t, L), torch.addcmul(y, t, M), torch.addcmul(zz, t, Nz)
             r2 = torch.addcmul(xn * xn, yn, yn)
             ok = ok & (r2 <= R2)
             if not nxt.aspheric_terms:
-                ok = ok & (1.0 - ck * zn >= 0)
+                ok = ok & (ck * zn <= 1.0)
             if not bool(ok.all()):
+                hand_back(ok, j)
                 keep = ok.nonzero().squeeze(1)
-                rows, t, xn, yn, zn, L, M, Nz, r2 = (v.index_select(0, keep) for v in (rows, t, xn, yn, zn, L, M, Nz, r2))
-                if not nxt.aspheric_terms:
-                    F, q = F.index_select(0, keep), q.index_select(0, keep)
+                t, xn, yn, zn, r2 = (v.index_select(0, keep) for v in (t, xn, yn, zn, r2))
             if rows.numel() == 0:
                 return
-            tracer.travel(bounce, rows, t)
+            tracer.travel(bounce, rows, t, n_of(self.media[j + 1], wl), self.media[j + 1])
+            start = None
+            if tracer.keeps_paths:
+                start = first.position + first.to_world(torch.stack((x, y, z), -1))
             # The normal (toward -z) and the residual of the hit.
             if nxt.aspheric_terms:
                 local_point = torch.stack((xn, yn, zn), -1)
-                n = nxt.local_normal(local_point)
+                nx, ny, nz = nxt.local_normal(local_point).unbind(-1)
                 tracer.note_residual(nxt.local_residual(local_point))
-                nx, ny, nz = n.unbind(-1)
             else:
                 nx, ny, nz = c * xn, c * yn, ck * zn - 1.0
                 if float(k.detach()) != 0:
                     inv = torch.rsqrt(1.0 - k * c * c * r2)
                     nx, ny, nz = nx * inv, ny * inv, nz * inv
-                # F at the hit, by the next step's arithmetic: |F| / 2 is its distance to first order.
-                tracer.note_residual((torch.addcmul(c * r2, ck * zn - 2.0, zn)).abs() * 0.5)
+                # |F| / 2 at the hit is its distance from the surface, to first order.
+                tracer.note_residual(torch.addcmul(c * r2, ck * zn - 2.0, zn).abs() * 0.5)
+            x, y, z = xn, yn, zn + vz1
+            if start is not None:
+                tracer.draw(bounce, rows, start, first.position + first.to_world(torch.stack((x, y, z), -1)))
             # 3. Refract at surface j + 1 into the gap after it (unit vectors, closed form).
-            into = self.media[j + 2]
-            n1 = bounce.index(rows)
-            n2 = bounce.index(rows, torch.full_like(rows, into))
+            n1, n2 = n_of(self.media[j + 1], wl), n_of(self.media[j + 2], wl)
             mu = n1 / n2
             cos_i = -torch.addcmul(torch.addcmul(L * nx, M, ny), Nz, nz)
             kk = torch.addcmul((1.0 - mu) * (1.0 + mu), mu * mu, cos_i * cos_i)
-            tir = kk < 0
-            g = mu * cos_i - kernels.safe_sqrt(kk)
+            g = mu * cos_i - kk.clamp(min=torch.finfo(kk.dtype).tiny).sqrt()
             L2, M2, N2 = torch.addcmul(mu * L, g, nx), torch.addcmul(mu * M, g, ny), torch.addcmul(mu * Nz, g, nz)
+            tir = kk < 0
             reflected = tir
             if tracer.fresnel:
                 cos_t = -torch.addcmul(torch.addcmul(L2 * nx, M2, ny), N2, nz)
-                R, _, _, _ = kernels.fresnel(cos_i, cos_t, n1, n2)
+                R, _, _, _ = kernels.fresnel(cos_i, cos_t, torch.as_tensor(n1), torch.as_tensor(n2))
                 reflected = tir | (tracer.uniform(rows.numel(), R) < R.detach())
                 tracer.counts["fresnel_reflected"] += (reflected & ~tir).sum()
             tracer.counts["tir"] += tir.sum()
-            z = zn + vz1
-            x, y = xn, yn
             if bool(reflected.any()):
-                # Mirror the reflected ones, write their state and leave them to the tracer.
+                # The reflected rays stay in gap j + 1, on surface j + 1: handed back.
                 two = 2.0 * cos_i
-                Lr, Mr, Nr = torch.addcmul(L, two, nx), torch.addcmul(M, two, ny), torch.addcmul(Nz, two, nz)
-                L2, M2, N2 = (torch.where(reflected, a, b) for a, b in ((Lr, L2), (Mr, M2), (Nr, N2)))
-            p_world = first.position + first.to_world(torch.stack((x, y, z), -1))
-            d_world = first.to_world(torch.stack((L2, M2, N2), -1))
-            if tracer.keeps_paths:
-                tracer.draw(bounce, rows, bounce.origin.index_select(0, rows), p_world)
-            medium = torch.where(reflected, bounce.medium.index_select(0, rows), torch.full_like(rows, into))
-            bounce.set(rows, origin=p_world, direction=d_world, medium=medium, leaving=torch.full_like(rows, j + 1))
-            if bool(reflected.any()):
+                back = reflected.nonzero().squeeze(1)
+                Lr, Mr, Nr = (torch.addcmul(a, two, b).index_select(0, back) for a, b in ((L, nx), (M, ny), (Nz, nz)))
+                self._write(bounce, rows.index_select(0, back), first, x.index_select(0, back), y.index_select(0, back),
+                            z.index_select(0, back), Lr, Mr, Nr, self.media[j + 1], j + 1)
                 go = (~reflected).nonzero().squeeze(1)
                 rows, x, y, z, L2, M2, N2 = (v.index_select(0, go) for v in (rows, x, y, z, L2, M2, N2))
+                if wl is not None:
+                    wl = wl.index_select(0, go)
             L, M, Nz = L2, M2, N2
             if rows.numel() == 0:
                 return
+
+    def _write(self, bounce, rows, first, x, y, z, L, M, Nz, medium, leaving):
+        """The state of `rows` after the lens: local columns to world points and directions."""
+        if rows.numel() == 0:
+            return
+        point = first.position + first.to_world(torch.stack((x, y, z), -1))
+        direction = first.to_world(torch.stack((L, M, Nz), -1))
+        bounce.set(rows, origin=point, direction=direction, medium=torch.full_like(rows, medium),
+                   leaving=torch.full_like(rows, leaving))
 
     def _certify_exit(self, bounce, rows, o, d):
         """Rays leaving the last surface forward that cannot meet this lens again on their

@@ -172,6 +172,18 @@ class Tracer:
             return self.n_table.index_select(0, medium)
         return self.n_table[medium, self.wavelength_of.index_select(0, self.ids.index_select(0, rows))]
 
+    def per_ray_index(self):
+        """True when indices differ from ray to ray (several wavelengths in a dispersive scene)."""
+        return self.n_table.ndim == 2 and self.n_table.shape[1] > 1
+
+    def n_scalar(self, medium):
+        """The index of `medium` when it is the same for every ray (a 0-d tensor)."""
+        return self.n_table[medium] if self.n_table.ndim == 1 else self.n_table[medium, 0]
+
+    def wavelength_rows(self, rows):
+        """Per row, the column of the index table (its distinct wavelength)."""
+        return self.wavelength_of.index_select(0, self.ids.index_select(0, rows))
+
     def uniform(self, k, like):
         return torch.rand(k, generator=self.generator, dtype=like.dtype, device=like.device)
 
@@ -182,12 +194,15 @@ class Tracer:
         if value is not None and value.numel():
             self.residual = torch.maximum(self.residual, value.detach().max())
 
-    def travel(self, bounce, rows, t):
-        """Rays of `rows` moved `t` through their current medium: optical path and absorption."""
+    def travel(self, bounce, rows, t, n=None, medium=None):
+        """Rays of `rows` moved `t` through their current medium (or `medium`, an id; index
+        `n`, default looked up): optical path and absorption."""
         if self.opl is not None:
-            self.opl = self.opl.index_put((rows,), self.opl.index_select(0, rows) + bounce.index(rows) * t, accumulate=False)
+            n = bounce.index(rows) if n is None else n
+            self.opl = self.opl.index_put((rows,), self.opl.index_select(0, rows) + n * t, accumulate=False)
         if self.alpha_table is not None:
-            alpha = self.alpha_table[bounce.medium.index_select(0, rows), self.ids.index_select(0, rows)]
+            media = bounce.medium.index_select(0, rows) if medium is None else torch.full_like(rows, medium)
+            alpha = self.alpha_table[media, self.ids.index_select(0, rows)]
             power = self.power.index_select(0, rows)
             kept = power * torch.exp(-alpha * t)
             self.totals["absorbed"] = self.totals["absorbed"] + (power - kept).sum()

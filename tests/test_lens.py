@@ -449,3 +449,36 @@ def test_refract_refuses_an_index_that_is_not_positive(n1, n2):
     normal = torch.tensor([[[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]], dtype=F64)
     with pytest.raises(ValueError, match="n1|n2|index"):
         rt.refract(vector, normal, n1, n2)
+
+
+def test_absorption_in_glass_follows_the_catalogue_transmittance():
+    """A 10 mm N-BK7 plate at normal incidence with `absorption = true` keeps tau10 of the
+    power: the catalogue's 10 mm internal transmittance at that wavelength (interpolated
+    linearly between its listed wavelengths, here read from core/data/glasses.json)."""
+    import json
+    import pathlib
+
+    from core.detector import Detector
+    from core.elements import Lens
+    from core.ray import Rays
+    from core.scene import Scene, trace
+
+    data = json.loads((pathlib.Path(__file__).parents[1] / "core" / "data" / "glasses.json").read_text())
+    entry = next(g for g in data["catalogues"]["SCHOTT"]["glasses"] if g["name"] == "N-BK7")
+    table = entry["transmittance"][0]
+    assert table["thickness_mm"] == 10
+    wavelengths, taus = zip(*sorted(zip(table["wavelength_nm"], table["tau"])))
+    for wavelength in (365.0, 400.0, 450.0):
+        tau = float(np.interp(wavelength, wavelengths, taus))
+        plate = Lens("plate", [{"radius": math.inf}, {"radius": math.inf}], [10.0], ["N-BK7"], 20.0)
+        n = 50
+        o = torch.stack((torch.linspace(-5, 5, n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64),
+                         torch.full((n,), -5.0, dtype=torch.float64)), -1)
+        d = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(n, 3).contiguous()
+        rays = Rays(o, d, wavelength=torch.full((n,), wavelength, dtype=torch.float64),
+                    power=torch.full((n,), 1.0 / n, dtype=torch.float64))
+        scene = Scene([], [plate], Detector([0, 0, 20.0], [0, 0, -1], [20, 20], (4, 4)), absorption=True)
+        stats = trace(scene, rays=rays, dtype=torch.float64).stats
+        assert stats["detected_power"] == pytest.approx(tau, rel=1e-12)
+        assert stats["absorbed_power"] == pytest.approx(1 - tau, rel=1e-9)
+        assert stats["power_balance_error"] < 1e-12
