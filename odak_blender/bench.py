@@ -288,7 +288,7 @@ def _ms(x):
     return f"{x * 1e3:.4g} ms" if x >= 1e-3 else f"{x * 1e6:.4g} us"
 
 
-def report(quick=False, mesh=True):
+def report(quick=False, mesh=True, sag=True):
     """Run every section and return the Markdown text."""
     torch.manual_seed(0)
     parts = [f"## Error against run time ({'quick' if quick else 'full'} run, torch {torch.__version__}, "
@@ -317,5 +317,15 @@ def report(quick=False, mesh=True):
                  _table(["kernel", "dtype", "rays", "time", "ns / ray", "worst error", "error measure"],
                         rows, ["kernel", "dtype", "rays", "time_s", "ns_per_ray", "worst_error", "note"],
                         [str, str, lambda x: f"{x:,}", _ms, lambda x: f"{x:.1f}", _e, str]))
+    if sag:
+        from . import bench_sag
+
+        parts.append(f"\n### Sag surfaces: `Sag.intersect` behind a circular aperture of radius {bench_sag.APERTURE:g} "
+                     "(rays within 15 deg of the axis)\n")
+        parts.append(_table(["surface", "method", "tolerance", "iterations", "dtype", "rays", "time", "ns / ray", "worst error",
+                             "error measure"], bench_sag.rows(quick=quick),
+                            ["surface", "method", "tolerance", "iterations", "dtype", "rays", "time_s", "ns_per_ray",
+                             "worst_error", "note"],
+                            [str, str, str, str, str, lambda x: f"{x:,}", _ms, lambda x: f"{x:.1f}", _e, str]))
     parts.append("\nErrors are against an independent extended-precision (np.longdouble) reference on the same inputs.")
     return "\n".join(parts) + "\n"
