@@ -72,6 +72,10 @@ class Element:
     def surfaces(self):
         return [(self.name, self.surface)]
 
+    def bounds(self):
+        """An axis-aligned box `(lo [3], hi [3])` holding the element (inf for an infinite plane)."""
+        return self.surface.bounds()
+
     def drawables(self, detail=None):
         """What the Blender bridge draws: `[(name, material or None, Tessellation)]`."""
         return [(self.name, self.material, self.surface.tessellate(detail))]
@@ -208,6 +212,10 @@ class Lens(Element):
     def register(self, media):
         self.media = [0] + [media.add(g) for g in self.glasses] + [0]
 
+    def bounds(self):
+        boxes = [s.bounds() for s in self.lens_surfaces] + [self.edge.bounds()]
+        return torch.stack([b[0] for b in boxes]).amin(0), torch.stack([b[1] for b in boxes]).amax(0)
+
     def surfaces(self):
         return [(f"{self.name} surface {j}", s) for j, s in enumerate(self.lens_surfaces)] + [(f"{self.name} edge", self.edge)]
 
@@ -290,15 +298,31 @@ class Lens(Element):
                 continue
             closer = ok & (t < best_t)
             best_t, best_j = torch.where(closer, t, best_t), torch.where(closer, j, best_j)
-        t, ok = self.edge.local_intersect(o, d, None if leaving is None else leaving == N)
-        closer = ok & (t < best_t)
-        if bool(closer.any()):
-            best_t, best_j = torch.where(closer, t, best_t), torch.where(closer, N, best_j)
+        if not (candidates == [0] and self._clear_of_edge(o, d, z_lo, z_hi)):
+            t, ok = self.edge.local_intersect(o, d, None if leaving is None else leaving == N)
+            closer = ok & (t < best_t)
+            if bool(closer.any()):
+                best_t, best_j = torch.where(closer, t, best_t), torch.where(closer, N, best_j)
         mask = best_j >= 0
         t = torch.where(mask, best_t, torch.zeros_like(best_t))
         p = torch.addcmul(o, t.unsqueeze(-1), d)
         normal = self._local_normal(p, best_j)
         return make_hit(rays, t, mask, self.lens_surfaces[0].to_world(normal), best_j)
+
+    def _clear_of_edge(self, o, d, z_lo, z_hi):
+        """True when every ray (all starting before the solid) stays inside the edge
+        cylinder over the solid's z range, or never gets there: r^2 is convex along a line,
+        so r <= R at both ends of the range means r <= R between them."""
+        dz = d[:, 2]
+        ahead = dz > 0
+        inv = 1.0 / torch.where(ahead, dz, torch.ones_like(dz))
+        R2 = (self.diameter / 2) ** 2
+        inside = torch.ones_like(ahead)
+        for z in (z_lo, z_hi):
+            t = (z - o[:, 2]) * inv
+            x, y = torch.addcmul(o[:, 0], t, d[:, 0]), torch.addcmul(o[:, 1], t, d[:, 1])
+            inside = inside & (torch.addcmul(x * x, y, y) <= R2)
+        return bool((inside | ~ahead).all())
 
     def _local_normal(self, p, j):
         """Unit normals (lens frame) at local points on surface j (the edge: outward)."""

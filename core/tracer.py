@@ -165,6 +165,15 @@ class Tracer:
         self.escape_length = escape_length
         self.ids = torch.arange(m0, device=device)
         self.medium = torch.zeros(m0, dtype=torch.long, device=device)
+        # Each element's bounding box (widened), or None where it has none (an infinite plane).
+        self.boxes = []
+        for element in self.elements:
+            lo, hi = (b.detach().to(dtype) for b in element.bounds())
+            if not (bool(torch.isfinite(lo).all()) and bool(torch.isfinite(hi).all())):
+                self.boxes.append(None)
+                continue
+            pad = 1e-6 * (1.0 + float(torch.maximum(lo.abs(), hi.abs()).max()))
+            self.boxes.append((lo - pad, hi + pad))
 
     # ---------------------------------------------------------------- services
     def index_of(self, medium, rows):
@@ -227,8 +236,21 @@ class Tracer:
         hits = []
         for k, element in enumerate(self.elements):
             rows = None
-            if skipped is not None and bool(skipped[k].any()):
-                rows = (~skipped[k]).nonzero().squeeze(1)
+            need = None if skipped is None or not bool(skipped[k].any()) else ~skipped[k]
+            box = self.boxes[k]
+            if k and box is not None and bool(torch.isfinite(best).any()):
+                # Rays whose nearest hit so far is nearer than the element's bounding box
+                # cannot hit it first: they are not tested against it.
+                lo, hi = box
+                gap = torch.maximum(lo - rays.origin, rays.origin - hi).clamp_(min=0)
+                near = kernels.dot3(gap, gap) <= best * best
+                need = near if need is None else need & near
+            if need is not None:
+                if not bool(need.any()):
+                    hits.append((None, None))
+                    continue
+                if not bool(need.all()):
+                    rows = need.nonzero().squeeze(1)
             sub = rays if rows is None else rays.select(rows)
             left = torch.where(leaving_element == k, leaving, torch.full_like(leaving, -1))
             hit = element.intersect(sub, left if rows is None else left.index_select(0, rows))
@@ -295,6 +317,8 @@ def _put(tensor, rows, values, name, bounce):
     """`tensor` with `rows` replaced by `values`: in place on the bounce's own copy when no
     gradient is involved (one copy per bounce, not one per write)."""
     values = values.to(tensor.dtype)
+    if rows.numel() == tensor.shape[0]:  # rows are sorted and distinct: all of them, in order
+        return values
     if torch.is_grad_enabled() and (tensor.requires_grad or values.requires_grad):
         return tensor.index_put((rows,), values)
     if name not in bounce.owned:
@@ -320,10 +344,12 @@ def _gather(rays, which, hits):
     mask = torch.zeros(m, dtype=torch.bool, device=rays.device)
     front = torch.zeros_like(mask)
     index = torch.full((m,), -1, dtype=torch.long, device=rays.device)
-    winners = [k for k in range(len(hits)) if bool((which == k).any())]
+    winners = [k for k in range(len(hits)) if hits[k][1] is not None and bool((which == k).any())]
     if len(winners) == 1 and hits[winners[0]][0] is None:
         return hits[winners[0]][1]  # one element has every hit: its record is the answer (misses are misses there)
     for k, (rows, hit) in enumerate(hits):
+        if hit is None:
+            continue
         win = (which == k).nonzero().squeeze(1)
         if win.numel() == 0:
             continue

@@ -50,7 +50,8 @@ class Plane(Surface):
         return kernels.dot3(points - self.point, self.normal).abs()
 
     def bounds(self):
-        reach = self.aperture.radius() if self.aperture is not None else float("inf")
+        bounded = self.aperture is not None and not self.aperture.outside  # a stop's plane is infinite
+        reach = self.aperture.radius() if bounded else float("inf")
         return self.point - reach, self.point + reach
 
     def tessellate(self, detail=None):

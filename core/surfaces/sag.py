@@ -256,6 +256,12 @@ class Sag(Surface):
 
     def local_residual(self, p):
         """Distance (to first order) of points in the vertex frame from the surface."""
+        if not self.aspheric_terms:  # the conic's F / |grad F| (|grad F| / 2 = sqrt(1 - k c^2 r^2) on it)
+            c, k = self.curvature, self.conic
+            x, y, z = p.unbind(-1)
+            r2 = torch.addcmul(x * x, y, y)
+            F = torch.addcmul(c * r2, c * (1.0 + k) * z - 2.0, z)
+            return F.abs() * (0.5 if float(k.detach()) == 0 else 0.5 * torch.rsqrt((1.0 - k * c * c * r2).clamp(min=1e-300)))
         r2 = torch.addcmul(p[:, 0] * p[:, 0], p[:, 1], p[:, 1])
         z, slope = self.sag(r2)
         return (p[:, 2] - z).abs() * torch.rsqrt(1.0 + 4.0 * slope * slope * r2)
