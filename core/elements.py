@@ -400,8 +400,8 @@ class Lens(Element):
         tracer = bounce.tracer
         vt = self.vertex_t
         o, d = first.to_local(point, direction)
-        x, y, z = o.unbind(-1)
-        L, M, Nz = d.unbind(-1)
+        x, y, z = kernels.columns(o)
+        L, M, Nz = kernels.columns(d)
         R2 = (self.diameter / 2) ** 2
         # Indices of refraction: numbers where every ray sees the same (no dispersion, or one
         # wavelength), else per ray from the trace's table.

@@ -31,6 +31,14 @@ def dot3(a, b):
     return torch.addcmul(torch.addcmul(a0 * b0, a1, b1), a2, b2)
 
 
+def columns(v):
+    """The three columns of `[m, 3]` as contiguous `[m]` tensors (a tuple of three is
+    returned as it is): elementwise work on strided columns costs about twice as much."""
+    if isinstance(v, tuple):
+        return v
+    return tuple(c.contiguous() for c in v.unbind(-1))
+
+
 def inf_norm(a):
     """max(|a_x|, |a_y|, |a_z|) over a last dimension of 3, by columns."""
     a0, a1, a2 = a.abs().unbind(-1)
@@ -278,8 +286,8 @@ def conic_roots(origin, direction, c, k):
     (a flat surface, or a paraboloid and a ray along its axis) there is one root, t1, and
     t2 is +inf. `real` is false where the line misses the conic. NaN-free gradients.
     """
-    x, y, z = origin.unbind(-1)
-    L, M, N = direction.unbind(-1)
+    x, y, z = columns(origin)
+    L, M, N = columns(direction)
     ck = c * (1.0 + k)
     F = torch.addcmul(c * torch.addcmul(x * x, y, y), ck * z - 2.0, z)
     G = N - torch.addcmul(c * torch.addcmul(x * L, y, M), ck * z, N)
@@ -315,8 +323,8 @@ def even_asphere(r2, coefficients):
 def cylinder_roots(origin, direction, radius):
     """Both roots of a ray with the cylinder x^2 + y^2 = radius^2 about z: `(t1, t2, real)`
     with t1 <= t2 where the line meets it (stable pair as in `conic_roots`)."""
-    x, y, _ = origin.unbind(-1)
-    L, M, _ = direction.unbind(-1)
+    x, y, _ = columns(origin)
+    L, M, _ = columns(direction)
     a = torch.addcmul(L * L, M, M)
     b = torch.addcmul(x * L, y, M)
     c = torch.addcmul(x * x, y, y) - radius * radius
@@ -352,8 +360,8 @@ def refract_unit(direction, normal, n1, n2):
     are >= 0; under total internal reflection the direction is the mirror reflection.
     `1 - mu^2 sin^2` is taken as `(1 - mu)(1 + mu) + mu^2 cos^2`, exact near grazing and
     exactly cos^2 for mu = 1 (the ray goes straight on)."""
-    L, M, N = direction.unbind(-1)
-    nx, ny, nz = normal.unbind(-1)
+    L, M, N = columns(direction)
+    nx, ny, nz = columns(normal)
     dn = torch.addcmul(torch.addcmul(L * nx, M, ny), N, nz)
     sign = torch.where(dn > 0, -torch.ones_like(dn), torch.ones_like(dn))  # the normal against the ray
     cos_i = dn.abs()

@@ -64,7 +64,10 @@ class Rays:
 
     def select(self, index):
         """The rays picked by a boolean mask or an index tensor, with all their fields."""
-        return Rays(**{f.name: (None if getattr(self, f.name) is None else getattr(self, f.name)[index]) for f in fields(self)})
+        if index.dtype == torch.bool:
+            index = index.nonzero().squeeze(1)
+        return Rays(**{f.name: (None if getattr(self, f.name) is None else getattr(self, f.name).index_select(0, index))
+                       for f in fields(self)})
 
 
 @dataclass
@@ -89,7 +92,9 @@ class Hit:
 
     def select(self, index):
         """The hits picked by a boolean mask or an index tensor."""
-        return Hit(*(getattr(self, f.name)[index] for f in fields(self)))
+        if index.dtype == torch.bool:
+            index = index.nonzero().squeeze(1)
+        return Hit(*(getattr(self, f.name).index_select(0, index) for f in fields(self)))
 
     def nearest(self, other):
         """Per ray, the nearer of two hit records (ties keep `self`)."""

@@ -296,11 +296,16 @@ class Tracer:
                     continue
                 step.element = k
                 step.element_surface = getattr(element, "surface", None)
-                element_hit = hit.select(rows)
+                element_hit = hit if rows.numel() == len(rays) else hit.select(rows)
                 self.note_residual(element.residual(element_hit.point, element_hit.index))
                 element.interact(step, rows, element_hit)
             alive = step.alive
             live = alive.nonzero().squeeze(1)
+            if live.numel() == len(rays):  # nothing stopped: the arrays as they are
+                rays = Rays(step.origin, step.direction, rays.wavelength, self.power, self.opl)
+                leaving_element, leaving, skipped = which, step.leaving, step.skipped
+                self.medium = step.medium
+                continue
             rays = Rays(step.origin.index_select(0, live), step.direction.index_select(0, live),
                         None if rays.wavelength is None else rays.wavelength.index_select(0, live),
                         self.power.index_select(0, live), None if self.opl is None else self.opl.index_select(0, live))

@@ -32,12 +32,13 @@ class Cylinder(Surface):
 
     def local_intersect(self, o, d, leaving=None):
         """Nearest hit `(t, mask)` for origins and directions in the local frame."""
-        t1, t2, real = kernels.cylinder_roots(o, d, self.radius)
-        scale = kernels.inf_norm(o) + self.radius
+        oc, dc = kernels.columns(o), kernels.columns(d)
+        t1, t2, real = kernels.cylinder_roots(oc, dc, self.radius)
+        scale = torch.maximum(torch.maximum(oc[0].abs(), oc[1].abs()), oc[2].abs()) + self.radius
         tolerance = kernels.SELF_HIT_ULPS * kernels.eps(t1) * scale
 
         def valid(t):
-            z = torch.addcmul(o[:, 2], t, d[:, 2])
+            z = torch.addcmul(oc[2], t, dc[2])
             return real & (t > tolerance) & (z >= self.z0) & (z <= self.z1)
 
         ok1, ok2 = valid(t1), valid(t2)

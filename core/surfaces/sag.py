@@ -133,21 +133,23 @@ class Sag(Surface):
         the start, never a hit). `scale` `[m]`: the magnitude of the world coordinates the
         start points were rounded in (default: their local magnitude)."""
         c, k = self.curvature, self.conic
-        t1, t2, real, q = kernels.conic_roots(o, d, c, k)
+        x, y, z = kernels.columns(o)
+        L, M, N = kernels.columns(d)
+        t1, t2, real, q = kernels.conic_roots((x, y, z), (L, M, N), c, k)
         eps = kernels.eps(t1)
-        rho = kernels.inf_norm(o)
+        rho = torch.maximum(torch.maximum(x.abs(), y.abs()), z.abs())
         scale = rho if scale is None else torch.maximum(scale, rho)
         # A start on the surface is off it by the rounding of its coordinates: F moves by
         # about 2 |grad| eps scale, and t1 = F / q with it (see kernels.conic_roots).
-        bound = kernels.SELF_HIT_ULPS * eps * (2.0 * scale * (1.0 + c.abs() * rho) + c.abs() * rho * rho + 2.0 * o[:, 2].abs())
+        bound = kernels.SELF_HIT_ULPS * eps * (2.0 * scale * (1.0 + c.abs() * rho) + c.abs() * rho * rho + 2.0 * z.abs())
         tolerance = bound / q.abs().clamp(min=torch.finfo(q.dtype).tiny)
         ck = c * (1.0 + k)
 
         def valid(t):
-            point = torch.addcmul(o, t.unsqueeze(-1), d)
-            ok = real & (t > tolerance) & torch.isfinite(t) & (1.0 - ck * point[:, 2] >= 0)
+            za = torch.addcmul(z, t, N)
+            ok = real & (t > tolerance) & torch.isfinite(t) & (ck * za <= 1.0)
             if self.aperture is not None:
-                ok = ok & self.aperture.contains(point[:, 0], point[:, 1])
+                ok = ok & self.aperture.contains(torch.addcmul(x, t, L), torch.addcmul(y, t, M))
             return ok
 
         ok1, ok2 = valid(t1), valid(t2)
