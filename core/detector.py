@@ -78,11 +78,12 @@ class Detector(Surface):
         fc, fr = column - c0, row - r0
         c0, r0 = c0.long(), r0.long()
         image = torch.zeros(height * width, dtype=power.dtype, device=power.device)
-        for dr, wr in ((0, 1 - fr), (1, fr)):
-            for dc, wc in ((0, 1 - fc), (1, fc)):
-                rr = (r0 + dr).clamp(max=height - 1)
-                cc = (c0 + dc).clamp(max=width - 1)
-                image = image.index_add(0, rr * width + cc, power * (wr * wc))
+        base = r0 * width + c0
+        # The neighbours right and below (clamped only for an image one pixel wide or high).
+        right, down = (1 if width > 1 else 0), (width if height > 1 else 0)
+        top, bottom = power * (1 - fr), power * fr
+        for offset, weight in ((0, top * (1 - fc)), (right, top * fc), (down, bottom * (1 - fc)), (down + right, bottom * fc)):
+            image = image.index_add(0, base + offset if offset else base, weight)
         return image.view(height, width)
 
     def residual(self, points, index=None):

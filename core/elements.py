@@ -368,8 +368,13 @@ class Lens(Element):
         if not bool(on.all()):
             rows, hit = rows[on], hit.select(on)
         j = hit.index
-        media = torch.tensor(self.media, device=j.device)
         forward = hit.front
+        if N > 1 and bool((forward & (j == 0)).all()) and bool((bounce.medium.index_select(0, rows) == self.media[0]).all()):
+            # The common case: every ray enters through the front from outside: the first
+            # refraction too is done on columns, with the others.
+            self._onward(bounce, rows, hit.point, bounce.direction.index_select(0, rows), refract_first=True)
+            return
+        media = torch.tensor(self.media, device=j.device)
         into = torch.where(forward, media[j + 1], media[j])
         direction, reflected = refract_rows(bounce, rows, hit.normal, bounce.index(rows), bounce.index(rows, into))
         go = forward & ~reflected & (j == 0)
@@ -382,7 +387,7 @@ class Lens(Element):
         if onward:
             self._onward(bounce, rows[go], hit.point[go], direction[go])
 
-    def _onward(self, bounce, rows, point, direction):
+    def _onward(self, bounce, rows, point, direction, refract_first=False):
         """Sequential tracing from surface 0 (rays just refracted forward into gap 1, their
         new state not yet written).
 
@@ -424,6 +429,51 @@ class Lens(Element):
             rows, x, y, z, L, M, Nz = (v.index_select(0, keep) for v in (rows, x, y, z, L, M, Nz))
             if wl is not None:
                 wl = wl.index_select(0, keep)
+
+        def refract(surface, xs, ys, zs, r2, L, M, Nz, n1, n2):
+            """Snell at `surface` (local columns of the hit, relative to its vertex): the new
+            direction's columns, the reflected mask, the normal's columns."""
+            c, k = surface.curvature, surface.conic
+            if surface.aspheric_terms:
+                nx, ny, nz = kernels.columns(surface.local_normal(torch.stack((xs, ys, zs), -1)))
+            else:
+                nx, ny, nz = c * xs, c * ys, c * (1.0 + k) * zs - 1.0
+                if float(k.detach()) != 0:
+                    inv = torch.rsqrt(1.0 - k * c * c * r2)
+                    nx, ny, nz = nx * inv, ny * inv, nz * inv
+            mu = n1 / n2
+            cos_i = -torch.addcmul(torch.addcmul(L * nx, M, ny), Nz, nz)
+            kk = torch.addcmul((1.0 - mu) * (1.0 + mu), mu * mu, cos_i * cos_i)
+            g = mu * cos_i - kk.clamp(min=torch.finfo(kk.dtype).tiny).sqrt()
+            L2, M2, N2 = torch.addcmul(mu * L, g, nx), torch.addcmul(mu * M, g, ny), torch.addcmul(mu * Nz, g, nz)
+            tir = kk < 0
+            reflected = tir
+            if tracer.fresnel:
+                cos_t = -torch.addcmul(torch.addcmul(L2 * nx, M2, ny), N2, nz)
+                R, _, _, _ = kernels.fresnel(cos_i, cos_t, torch.as_tensor(n1), torch.as_tensor(n2))
+                reflected = tir | (tracer.uniform(rows.numel(), R) < R.detach())
+                tracer.counts["fresnel_reflected"] += (reflected & ~tir).sum()
+            tracer.counts["tir"] += tir.sum()
+            if bool(reflected.any()):
+                two = 2.0 * cos_i
+                Lr, Mr, Nr = torch.addcmul(L, two, nx), torch.addcmul(M, two, ny), torch.addcmul(Nz, two, nz)
+                L2, M2, N2 = (torch.where(reflected, a, b) for a, b in ((Lr, L2), (Mr, M2), (Nr, N2)))
+            return L2, M2, N2, reflected
+
+        if refract_first:
+            s0 = self.lens_surfaces[0]
+            L, M, Nz, reflected = refract(s0, x, y, z, torch.addcmul(x * x, y, y), L, M, Nz, n_of(self.media[0], wl),
+                                          n_of(self.media[1], wl))
+            if bool(reflected.any()):
+                back = reflected.nonzero().squeeze(1)
+                self._write(bounce, rows.index_select(0, back), first, *(v.index_select(0, back) for v in (x, y, z, L, M, Nz)),
+                            self.media[0], 0)
+                go = (~reflected).nonzero().squeeze(1)
+                rows, x, y, z, L, M, Nz = (v.index_select(0, go) for v in (rows, x, y, z, L, M, Nz))
+                if wl is not None:
+                    wl = wl.index_select(0, go)
+            if rows.numel() == 0:
+                return
 
         for j in range(N):
             s = self.lens_surfaces[j]
@@ -481,43 +531,22 @@ class Lens(Element):
             start = None
             if tracer.keeps_paths:
                 start = first.position + first.to_world(torch.stack((x, y, z), -1))
-            # The normal (toward -z) and the residual of the hit.
+            # The residual of the hit.
             if nxt.aspheric_terms:
-                local_point = torch.stack((xn, yn, zn), -1)
-                nx, ny, nz = nxt.local_normal(local_point).unbind(-1)
-                tracer.note_residual(nxt.local_residual(local_point))
+                tracer.note_residual(nxt.local_residual(torch.stack((xn, yn, zn), -1)))
             else:
-                nx, ny, nz = c * xn, c * yn, ck * zn - 1.0
-                if float(k.detach()) != 0:
-                    inv = torch.rsqrt(1.0 - k * c * c * r2)
-                    nx, ny, nz = nx * inv, ny * inv, nz * inv
                 # |F| / 2 at the hit is its distance from the surface, to first order.
                 tracer.note_residual(torch.addcmul(c * r2, ck * zn - 2.0, zn).abs() * 0.5)
             x, y, z = xn, yn, zn + vz1
             if start is not None:
                 tracer.draw(bounce, rows, start, first.position + first.to_world(torch.stack((x, y, z), -1)))
             # 3. Refract at surface j + 1 into the gap after it (unit vectors, closed form).
-            n1, n2 = n_of(self.media[j + 1], wl), n_of(self.media[j + 2], wl)
-            mu = n1 / n2
-            cos_i = -torch.addcmul(torch.addcmul(L * nx, M, ny), Nz, nz)
-            kk = torch.addcmul((1.0 - mu) * (1.0 + mu), mu * mu, cos_i * cos_i)
-            g = mu * cos_i - kk.clamp(min=torch.finfo(kk.dtype).tiny).sqrt()
-            L2, M2, N2 = torch.addcmul(mu * L, g, nx), torch.addcmul(mu * M, g, ny), torch.addcmul(mu * Nz, g, nz)
-            tir = kk < 0
-            reflected = tir
-            if tracer.fresnel:
-                cos_t = -torch.addcmul(torch.addcmul(L2 * nx, M2, ny), N2, nz)
-                R, _, _, _ = kernels.fresnel(cos_i, cos_t, torch.as_tensor(n1), torch.as_tensor(n2))
-                reflected = tir | (tracer.uniform(rows.numel(), R) < R.detach())
-                tracer.counts["fresnel_reflected"] += (reflected & ~tir).sum()
-            tracer.counts["tir"] += tir.sum()
+            L2, M2, N2, reflected = refract(nxt, xn, yn, zn, r2, L, M, Nz, n_of(self.media[j + 1], wl), n_of(self.media[j + 2], wl))
             if bool(reflected.any()):
                 # The reflected rays stay in gap j + 1, on surface j + 1: handed back.
-                two = 2.0 * cos_i
                 back = reflected.nonzero().squeeze(1)
-                Lr, Mr, Nr = (torch.addcmul(a, two, b).index_select(0, back) for a, b in ((L, nx), (M, ny), (Nz, nz)))
-                self._write(bounce, rows.index_select(0, back), first, x.index_select(0, back), y.index_select(0, back),
-                            z.index_select(0, back), Lr, Mr, Nr, self.media[j + 1], j + 1)
+                self._write(bounce, rows.index_select(0, back), first, *(v.index_select(0, back) for v in (x, y, z, L2, M2, N2)),
+                            self.media[j + 1], j + 1)
                 go = (~reflected).nonzero().squeeze(1)
                 rows, x, y, z, L2, M2, N2 = (v.index_select(0, go) for v in (rows, x, y, z, L2, M2, N2))
                 if wl is not None:
