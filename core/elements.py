@@ -286,6 +286,12 @@ class Lens(Element):
                 candidates = [0]
             elif bool((o[:, 2] > z_hi).all()):
                 candidates = [N - 1]
+        if candidates == [0] and not self.lens_surfaces[0].aspheric_terms:
+            lean = self._front_hits(o, d, z_lo, z_hi)
+            if lean is not None:
+                t, mask, normal = lean
+                return make_hit(rays, t, mask, self.lens_surfaces[0].to_world(normal),
+                                torch.where(mask, torch.zeros_like(t, dtype=torch.long), torch.full_like(t, -1, dtype=torch.long)))
         best_t = best_j = None
         vt = self.vertex_t
         for j in candidates:
@@ -308,6 +314,35 @@ class Lens(Element):
         p = torch.addcmul(o, t.unsqueeze(-1), d)
         normal = self._local_normal(p, best_j)
         return make_hit(rays, t, mask, self.lens_surfaces[0].to_world(normal), best_j)
+
+    def _front_hits(self, o, d, z_lo, z_hi):
+        """Hits on the first surface (a conic) of rays that all start before the solid, on
+        columns: `(t, mask, local normal)`, or None where the general search is needed (a
+        ray may reach the edge, or meets the conic's sheet twice inside the aperture)."""
+        if not self._clear_of_edge(o, d, z_lo, z_hi):
+            return None
+        s = self.lens_surfaces[0]
+        c, k = s.curvature, s.conic
+        ck = c * (1.0 + k)
+        x, y, z = kernels.columns(o)
+        L, M, N = kernels.columns(d)
+        t1, t2, real, q = kernels.conic_roots((x, y, z), (L, M, N), c, k)
+        R2 = (self.diameter / 2) ** 2
+
+        def on_sheet(t):
+            xa, ya, za = torch.addcmul(x, t, L), torch.addcmul(y, t, M), torch.addcmul(z, t, N)
+            return real & (t > 0) & (ck * za <= 1.0) & (torch.addcmul(xa * xa, ya, ya) <= R2), xa, ya, za
+
+        ok1, xa, ya, za = on_sheet(t1)
+        ok2 = on_sheet(t2)[0]
+        if bool((ok2 & (~ok1 | (t2 < t1))).any()):
+            return None
+        t = torch.where(ok1, t1, torch.zeros_like(t1))
+        nx, ny, nz = c * xa, c * ya, ck * za - 1.0
+        normal = torch.stack((nx, ny, nz), -1)
+        if float(k.detach()) != 0:
+            normal = normal * torch.rsqrt((1.0 - k * c * c * torch.addcmul(xa * xa, ya, ya)).clamp(min=1e-300)).unsqueeze(-1)
+        return t, ok1, normal
 
     def _clear_of_edge(self, o, d, z_lo, z_hi):
         """True when every ray (all starting before the solid) stays inside the edge
