@@ -859,3 +859,28 @@ def test_lens_mesh_agrees_with_the_core_lens_under_blender_ray_casts(scene):
             assert distance == pytest.approx(float(hit.t[k]), abs=8e-3), (surface, k)
             # Blender's face normal faces the ray (outward); the core's sag normals face -axis.
             assert np.dot(normal, direction[k]) < 0 and abs(float(np.dot(normal, hit.normal[k].numpy()))) > 0.99
+
+
+def test_flat_surfaces_are_drawn_flat_and_curved_ones_smooth():
+    """A prism (a mesh: no normals) is welded into a closed solid but keeps flat faces, so
+    Cycles does not round its edges; a sphere and a lens are smooth."""
+    import numpy as np
+
+    from core.elements import Lens
+    from core.geometry import prism_triangles
+    from core.surfaces import Mesh
+
+    blender.empty_scene()
+    prism = blender.add_surface(Mesh.from_triangles(prism_triangles([0.0, 0.0, 0.0], 2.0, 1.0)), name="prism")
+    smooth = np.zeros(len(prism.data.polygons), dtype=bool)
+    prism.data.polygons.foreach_get("use_smooth", smooth)
+    assert len(prism.data.vertices) == 6 and not smooth.any()
+    ball = blender.add_surface(core.Sphere([0.0, 0.0, 0.0], 1.0), name="ball")
+    smooth = np.zeros(len(ball.data.polygons), dtype=bool)
+    ball.data.polygons.foreach_get("use_smooth", smooth)
+    assert smooth.all()
+    lens = Lens("l", [{"radius": 30.0}, {"radius": -30.0}], [4.0], ["N-BK7"], 20.0)
+    objects = blender.add_element(lens)
+    smooth = np.zeros(len(objects[0].data.polygons), dtype=bool)
+    objects[0].data.polygons.foreach_get("use_smooth", smooth)
+    assert smooth.mean() > 0.99

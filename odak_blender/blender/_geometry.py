@@ -269,6 +269,9 @@ def _mesh_datablock(name, vertices, faces, corners=None, sharp=None, material_in
     mesh.update(calc_edges=True)
     if corners is not None:
         _set_corner_normals(mesh, corners, sharp)
+    else:  # no normals given: flat faces (Blender 5.0 makes new faces smooth, which would
+        # round a welded prism's edges in the render)
+        mesh.polygons.foreach_set("use_smooth", np.zeros(len(mesh.polygons), dtype=bool))
     return mesh
 
 
