@@ -62,12 +62,14 @@ class Detector(Surface):
         row = (0.5 - y / self.size[1]) * height - 0.5
         return column, row
 
-    def splat(self, points, power):
+    def splat(self, points, power, group=None, groups=1):
         """Accumulate `power` `[m]` at `points` `[m, 3]` into an `[H, W]` image by bilinear splatting.
 
         Differentiable with respect to the points (through the weights) and the power.
         Power that falls beyond the outermost pixel centres is shared with the pixels that
-        exist only, so a ray on the rectangle always deposits its whole power.
+        exist only, so a ray on the rectangle always deposits its whole power. With `group`
+        `[m]` (integers below `groups`) each point goes into the image of its group: the
+        result is then `[groups, H, W]`.
         """
         width, height = self.resolution
         column, row = self.pixel_coordinates(points)
@@ -77,14 +79,16 @@ class Detector(Surface):
         r0 = row.detach().floor().clamp(max=max(height - 2, 0))
         fc, fr = column - c0, row - r0
         c0, r0 = c0.long(), r0.long()
-        image = torch.zeros(height * width, dtype=power.dtype, device=power.device)
+        image = torch.zeros(groups * height * width, dtype=power.dtype, device=power.device)
         base = r0 * width + c0
+        if group is not None:
+            base = base + group * (height * width)
         # The neighbours right and below (clamped only for an image one pixel wide or high).
         right, down = (1 if width > 1 else 0), (width if height > 1 else 0)
         top, bottom = power * (1 - fr), power * fr
         for offset, weight in ((0, top * (1 - fc)), (right, top * fc), (down, bottom * (1 - fc)), (down + right, bottom * fc)):
             image = image.index_add(0, base + offset if offset else base, weight)
-        return image.view(height, width)
+        return image.view(height, width) if group is None else image.view(groups, height, width)
 
     def residual(self, points, index=None):
         return kernels.dot3(points - self.center, self.normal).abs()

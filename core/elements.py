@@ -20,7 +20,7 @@ import math
 import torch
 
 from . import _checks, kernels, materials
-from .interactions import INTERACTIONS, Absorb, refract_rows
+from .interactions import INTERACTIONS, Absorb, fresnel_choice, refract_rows
 from .surfaces import Circular, Plane, Rectangular
 from .surfaces.base import make_hit
 from .surfaces.cylinder import Cylinder
@@ -51,7 +51,7 @@ class Element:
             else:
                 interaction = INTERACTIONS[interaction]()
         self.interaction = interaction
-        self.material = getattr(interaction, "material", material)
+        self.material = interaction.material
 
     @property
     def kind(self):
@@ -59,6 +59,10 @@ class Element:
 
     def register(self, media):
         self.interaction.register(media)
+
+    def materials(self):
+        """The materials the element's rays may travel in (its glass, if it refracts)."""
+        return [] if self.material is None else [self.material]
 
     def intersect(self, rays, leaving=None):
         return self.surface.intersect(rays, leaving)
@@ -115,6 +119,7 @@ class Lens(Element):
     """
 
     kind = "refract"
+    surface = None  # a solid of several surfaces: see `lens_surfaces` and `edge`
 
     def __init__(self, name, surfaces, thickness, glass, diameter, position=(0.0, 0.0, 0.0), axis=(0.0, 0.0, 1.0),
                  up=None, color=None):
@@ -211,6 +216,9 @@ class Lens(Element):
     # ---------------------------------------------------------------- the interface
     def register(self, media):
         self.media = [0] + [media.add(g) for g in self.glasses] + [0]
+
+    def materials(self):
+        return list(self.glasses)
 
     def bounds(self):
         boxes = [s.bounds() for s in self.lens_surfaces] + [self.edge.bounds()]
@@ -319,14 +327,15 @@ class Lens(Element):
         """Hits on the first surface (a conic) of rays that all start before the solid, on
         columns: `(t, mask, local normal)`, or None where the general search is needed (a
         ray may reach the edge, or meets the conic's sheet twice inside the aperture)."""
+        o, d = kernels.columns(o), kernels.columns(d)
         if not self._clear_of_edge(o, d, z_lo, z_hi):
             return None
         s = self.lens_surfaces[0]
         c, k = s.curvature, s.conic
         ck = c * (1.0 + k)
-        x, y, z = kernels.columns(o)
-        L, M, N = kernels.columns(d)
-        t1, t2, real, q = kernels.conic_roots((x, y, z), (L, M, N), c, k)
+        x, y, z = o
+        L, M, N = d
+        t1, t2, real, _ = kernels.conic_roots(o, d, c, k)
         R2 = (self.diameter / 2) ** 2
 
         def on_sheet(t):
@@ -337,27 +346,7 @@ class Lens(Element):
         ok2 = on_sheet(t2)[0]
         if bool((ok2 & (~ok1 | (t2 < t1))).any()):
             return None
-        t = torch.where(ok1, t1, torch.zeros_like(t1))
-        nx, ny, nz = c * xa, c * ya, ck * za - 1.0
-        normal = torch.stack((nx, ny, nz), -1)
-        if float(k.detach()) != 0:
-            normal = normal * torch.rsqrt((1.0 - k * c * c * torch.addcmul(xa * xa, ya, ya)).clamp(min=1e-300)).unsqueeze(-1)
-        return t, ok1, normal
-
-    def _clear_of_edge(self, o, d, z_lo, z_hi):
-        """True when every ray (all starting before the solid) stays inside the edge
-        cylinder over the solid's z range, or never gets there: r^2 is convex along a line,
-        so r <= R at both ends of the range means r <= R between them."""
-        dz = d[:, 2]
-        ahead = dz > 0
-        inv = 1.0 / torch.where(ahead, dz, torch.ones_like(dz))
-        R2 = (self.diameter / 2) ** 2
-        inside = torch.ones_like(ahead)
-        for z in (z_lo, z_hi):
-            t = (z - o[:, 2]) * inv
-            x, y = torch.addcmul(o[:, 0], t, d[:, 0]), torch.addcmul(o[:, 1], t, d[:, 1])
-            inside = inside & (torch.addcmul(x * x, y, y) <= R2)
-        return bool((inside | ~ahead).all())
+        return torch.where(ok1, t1, 0.0), ok1, torch.stack(s.normal_columns(xa, ya, za), -1)
 
     def _local_normal(self, p, j):
         """Unit normals (lens frame) at local points on surface j (the edge: outward)."""
@@ -465,40 +454,22 @@ class Lens(Element):
             if wl is not None:
                 wl = wl.index_select(0, keep)
 
-        def refract(surface, xs, ys, zs, r2, L, M, Nz, n1, n2):
-            """Snell at `surface` (local columns of the hit, relative to its vertex): the new
-            direction's columns, the reflected mask, the normal's columns."""
-            c, k = surface.curvature, surface.conic
-            if surface.aspheric_terms:
-                nx, ny, nz = kernels.columns(surface.local_normal(torch.stack((xs, ys, zs), -1)))
-            else:
-                nx, ny, nz = c * xs, c * ys, c * (1.0 + k) * zs - 1.0
-                if float(k.detach()) != 0:
-                    inv = torch.rsqrt(1.0 - k * c * c * r2)
-                    nx, ny, nz = nx * inv, ny * inv, nz * inv
-            mu = n1 / n2
-            cos_i = -torch.addcmul(torch.addcmul(L * nx, M, ny), Nz, nz)
-            kk = torch.addcmul((1.0 - mu) * (1.0 + mu), mu * mu, cos_i * cos_i)
-            g = mu * cos_i - kk.clamp(min=torch.finfo(kk.dtype).tiny).sqrt()
-            L2, M2, N2 = torch.addcmul(mu * L, g, nx), torch.addcmul(mu * M, g, ny), torch.addcmul(mu * Nz, g, nz)
-            tir = kk < 0
-            reflected = tir
-            if tracer.fresnel:
-                cos_t = -torch.addcmul(torch.addcmul(L2 * nx, M2, ny), N2, nz)
-                R, _, _, _ = kernels.fresnel(cos_i, cos_t, torch.as_tensor(n1), torch.as_tensor(n2))
-                reflected = tir | (tracer.uniform(rows.numel(), R) < R.detach())
-                tracer.counts["fresnel_reflected"] += (reflected & ~tir).sum()
-            tracer.counts["tir"] += tir.sum()
-            if bool(reflected.any()):
-                two = 2.0 * cos_i
-                Lr, Mr, Nr = torch.addcmul(L, two, nx), torch.addcmul(M, two, ny), torch.addcmul(Nz, two, nz)
-                L2, M2, N2 = (torch.where(reflected, a, b) for a, b in ((Lr, L2), (Mr, M2), (Nr, N2)))
-            return L2, M2, N2, reflected
+        def refract(surface, xs, ys, zs, L, M, Nz, n1, n2):
+            """Snell (and Fresnel) at `surface`, at the local columns of the hit relative to
+            its vertex: the new direction's columns and the reflected mask."""
+            n = surface.normal_columns(xs, ys, zs)
+            out, tir, cos_i, cos_t = kernels.snell_columns((L, M, Nz), n, n1, n2)
+            reflected = fresnel_choice(tracer, tir, cos_i, cos_t, n1, n2)
+            if reflected is not tir and bool((reflected & ~tir).any()):
+                # Fresnel's reflections (total internal ones are mirrored already).
+                two = 2.0 * torch.addcmul(torch.addcmul(L * n[0], M, n[1]), Nz, n[2])
+                mirror = (L - two * n[0], M - two * n[1], Nz - two * n[2])
+                out = tuple(torch.where(reflected & ~tir, a, b) for a, b in zip(mirror, out))
+            return (*out, reflected)
 
         if refract_first:
             s0 = self.lens_surfaces[0]
-            L, M, Nz, reflected = refract(s0, x, y, z, torch.addcmul(x * x, y, y), L, M, Nz, n_of(self.media[0], wl),
-                                          n_of(self.media[1], wl))
+            L, M, Nz, reflected = refract(s0, x, y, z, L, M, Nz, n_of(self.media[0], wl), n_of(self.media[1], wl))
             if bool(reflected.any()):
                 back = reflected.nonzero().squeeze(1)
                 self._write(bounce, rows.index_select(0, back), first, *(v.index_select(0, back) for v in (x, y, z, L, M, Nz)),
@@ -520,16 +491,14 @@ class Lens(Element):
                                              torch.ones_like(rows, dtype=torch.bool))
             elif float(c.detach()) > 0:
                 zz = z - vt[j]
-                ck = c * (1.0 + k)
-                G = Nz - torch.addcmul(c * torch.addcmul(x * L, y, M), ck * zz, Nz)
-                H = torch.addcmul(c * torch.addcmul(L * L, M, M), ck * Nz, Nz)
-                t2 = 2.0 * G / H  # the other root: F ~ 0 on the surface
+                # The other root (the first is the start itself, ~0).
+                _, t2, real, _ = kernels.conic_roots((x, y, zz), (L, M, Nz), c, k)
                 xa, ya, za = torch.addcmul(x, t2, L), torch.addcmul(y, t2, M), torch.addcmul(zz, t2, Nz)
-                again = (t2 > 0) & (ck * za <= 1.0) & (torch.addcmul(xa * xa, ya, ya) <= R2)
+                again = real & (t2 > 0) & (c * (1.0 + k) * za <= 1.0) & (torch.addcmul(xa * xa, ya, ya) <= R2)
             if j == N - 1:
                 hand_back(None if again is None else ~again, j)
                 self._write(bounce, rows, first, x, y, z, L, M, Nz, self.media[N], j)
-                self._certify_exit(bounce, rows, torch.stack((x, y, z), -1), torch.stack((L, M, Nz), -1))
+                self._certify_exit(bounce, rows, (x, y, z), (L, M, Nz))
                 return
             hand_back(None if again is None else ~again, j)
             if rows.numel() == 0:
@@ -543,14 +512,10 @@ class Lens(Element):
             else:
                 c, k = nxt.curvature, nxt.conic
                 ck = c * (1.0 + k)
-                F = torch.addcmul(c * torch.addcmul(x * x, y, y), ck * zz - 2.0, zz)
-                G = Nz - torch.addcmul(c * torch.addcmul(x * L, y, M), ck * zz, Nz)
-                H = torch.addcmul(c * torch.addcmul(L * L, M, M), ck * Nz, Nz)
-                disc = torch.addcmul(G * G, H, F, value=-1)
-                q = G + disc.clamp(min=torch.finfo(disc.dtype).tiny).sqrt().copysign(G)
-                q = q + (q == 0)  # never 0: t stays finite (and so do its gradients) for the misses
-                t = F / q
-                ok = (disc >= 0) & (t > 0)
+                # The root through the vertex sheet (checked below); the far one is never
+                # met first from inside the lens.
+                t, _, real, _ = kernels.conic_roots((x, y, zz), (L, M, Nz), c, k)
+                ok = real & (t > 0)
             xn, yn, zn = torch.addcmul(x, t, L), torch.addcmul(y, t, M), torch.addcmul(zz, t, Nz)
             r2 = torch.addcmul(xn * xn, yn, yn)
             ok = ok & (r2 <= R2)
@@ -574,9 +539,9 @@ class Lens(Element):
                 tracer.note_residual(torch.addcmul(c * r2, ck * zn - 2.0, zn).abs() * 0.5)
             x, y, z = xn, yn, zn + vz1
             if start is not None:
-                tracer.draw(bounce, rows, start, first.position + first.to_world(torch.stack((x, y, z), -1)))
+                tracer.draw(rows, start, first.position + first.to_world(torch.stack((x, y, z), -1)))
             # 3. Refract at surface j + 1 into the gap after it (unit vectors, closed form).
-            L2, M2, N2, reflected = refract(nxt, xn, yn, zn, r2, L, M, Nz, n_of(self.media[j + 1], wl), n_of(self.media[j + 2], wl))
+            L2, M2, N2, reflected = refract(nxt, xn, yn, zn, L, M, Nz, n_of(self.media[j + 1], wl), n_of(self.media[j + 2], wl))
             if bool(reflected.any()):
                 # The reflected rays stay in gap j + 1, on surface j + 1: handed back.
                 back = reflected.nonzero().squeeze(1)
@@ -600,19 +565,36 @@ class Lens(Element):
                    leaving=torch.full_like(rows, leaving))
 
     def _certify_exit(self, bounce, rows, o, d):
-        """Rays leaving the last surface forward that cannot meet this lens again on their
-        way out: inside the edge cylinder until they pass the lens's last z (r^2 is convex
-        along a line), and not again on the last surface (checked by the caller)."""
+        """Rays leaving the last surface forward (local columns `o`, `d`) that cannot meet
+        this lens again on their way out: inside the edge cylinder until they pass the
+        lens's last z (r^2 is convex along a line), and not again on the last surface
+        (checked by the caller)."""
         if rows.numel() == 0:
             return
-        z_max = max(vz + s._bracket_slab()[1] for vz, s in zip(self.vertex_z, self.lens_surfaces))
-        R = self.diameter / 2
-        dz = d[:, 2]
-        t_out = (z_max - o[:, 2]) / torch.where(dz > 0, dz, torch.ones_like(dz))
-        p = torch.addcmul(o, t_out.clamp(min=0).unsqueeze(-1), d)
-        safe = (dz > 0) & (torch.addcmul(p[:, 0] * p[:, 0], p[:, 1], p[:, 1]) <= R * R)
-        bounce.skip(rows[safe])
+        ahead, inside = self._inside_edge_at(o, d, (self._z_range()[1],))
+        bounce.skip(rows[ahead & inside])
 
+    def _clear_of_edge(self, o, d, z_lo, z_hi):
+        """True when every ray (all starting before the solid) stays inside the edge
+        cylinder over the solid's z range, or never gets there: r <= R at both ends of the
+        range means r <= R between them."""
+        ahead, inside = self._inside_edge_at(kernels.columns(o), kernels.columns(d), (z_lo, z_hi))
+        return bool((inside | ~ahead).all())
+
+    def _inside_edge_at(self, o, d, zs):
+        """For rays (local columns `o`, `d`): whether they travel along +z, and whether,
+        where they cross each plane z of `zs`, they are inside the edge cylinder."""
+        x0, y0, z0 = o
+        L, M, N = d
+        ahead = N > 0
+        inv = 1.0 / torch.where(ahead, N, 1.0)
+        R2 = (self.diameter / 2) ** 2
+        inside = torch.ones_like(ahead)
+        for z in zs:
+            t = ((z - z0) * inv).clamp(min=0)
+            x, y = torch.addcmul(x0, t, L), torch.addcmul(y0, t, M)
+            inside = inside & (torch.addcmul(x * x, y, y) <= R2)
+        return ahead, inside
 
 def _shift(p, vz):
     """Points `[m, 3]` moved by -vz along z (vz a 0-d tensor: differentiable)."""
@@ -628,34 +610,24 @@ def paraxial(lens, wavelength=D_LINE):
     principal planes' distances from the first and last vertices, `front_principal` and
     `rear_principal`. Differentiable with respect to radii and thicknesses.
     """
-    surfaces = lens.lens_surfaces
-    n = [1.0] + [float(g.index(torch.tensor(wavelength, dtype=torch.float64))) if getattr(g, "dispersive", False)
-                 else float(g.index()) for g in lens.glasses] + [1.0]
-    thickness = [t.to(torch.float64) for t in lens.thickness]
+    n = [1.0] + [float(g.index(torch.tensor(wavelength, dtype=torch.float64)) if g.dispersive else g.index())
+                 for g in lens.glasses] + [1.0]
+    c = [s.curvature.to(torch.float64) for s in lens.lens_surfaces]
+    t = [x.to(torch.float64) for x in lens.thickness]
 
-    def trace(order, ts):
+    def marginal(curvatures, indices, thicknesses):
+        """The (y, nu) of a ray entering parallel at height 1, after the last surface."""
         y, nu = torch.ones((), dtype=torch.float64), torch.zeros((), dtype=torch.float64)
-        y0 = y
-        for k, (j, c) in enumerate(order):
-            nu = nu - y * c * (n[j + 1] - n[j])
-            if k < len(order) - 1:
-                y = y + ts[k] * nu / n[j + 1]
-        return y0, y, nu
+        for j, cj in enumerate(curvatures):
+            nu = nu - y * cj * (indices[j + 1] - indices[j])
+            if j < len(thicknesses):
+                y = y + thicknesses[j] * nu / indices[j + 1]
+        return y, nu
 
-    forward = [(j, s.curvature.to(torch.float64)) for j, s in enumerate(surfaces)]
-    y0, y, nu = trace(forward, thickness)
-    power = -nu / y0
-    efl = 1.0 / power
-    bfl = -y / nu
-    # Backward: the lens reversed (surfaces in reverse order, curvatures negated, media reversed).
-    n_rev = n[::-1]
-    yb, nub = torch.ones((), dtype=torch.float64), torch.zeros((), dtype=torch.float64)
-    rev = list(reversed(range(len(surfaces))))
-    for k, j in enumerate(rev):
-        c = -surfaces[j].curvature.to(torch.float64)
-        nub = nub - yb * c * (n_rev[k + 1] - n_rev[k])
-        if k < len(rev) - 1:
-            yb = yb + thickness[j - 1] * nub / n_rev[k + 1]
-    ffl = yb / nub  # distance from the first vertex, along +axis (negative: in front)
+    y, nu = marginal(c, n, t)
+    efl, bfl = -1.0 / nu, -y / nu
+    # The front focus: the lens reversed (surfaces in reverse order, curvatures negated).
+    yb, nub = marginal([-x for x in reversed(c)], n[::-1], t[::-1])
+    ffl = yb / nub  # from the first vertex, along +axis (negative: in front of it)
     return {"efl": efl, "bfl": bfl, "ffl": ffl, "f_number": efl / lens.diameter,
             "rear_principal": bfl - efl, "front_principal": ffl + efl, "wavelength": wavelength}

@@ -19,17 +19,46 @@ def refract_rows(bounce, rows, normal, n_from, n_to):
     reflected with probability R, so the expected power splits as R and T = 1 - R."""
     d = bounce.direction.index_select(0, rows)
     out, tir, cos_i, cos_t = kernels.refract_unit(d, normal, n_from, n_to)
-    bounce.tracer.counts["tir"] += tir.sum()
-    if not bounce.tracer.fresnel:
+    reflected = fresnel_choice(bounce.tracer, tir, cos_i, cos_t, n_from, n_to)
+    if reflected is tir:
         return out, tir
-    R, _, _, _ = kernels.fresnel(cos_i, cos_t, n_from, n_to)
-    reflected = tir | (bounce.tracer.uniform(rows.numel(), d) < R.detach())
-    bounce.tracer.counts["fresnel_reflected"] += (reflected & ~tir).sum()
     mirror = kernels.reflect_direction(d, normal)
     return torch.where((reflected & ~tir).unsqueeze(-1), mirror, out), reflected
 
 
-class Refract:
+def fresnel_choice(tracer, tir, cos_i, cos_t, n1, n2):
+    """Which rays reflect at a refracting surface: those under total internal reflection
+    and, when the scene asks for Fresnel, each other one with probability R (unpolarized)
+    by the trace's seeded roulette. Counts both in the tracer; returns `tir` itself when
+    Fresnel is off."""
+    tracer.counts["tir"] += tir.sum()
+    if not tracer.fresnel:
+        return tir
+    R, _, _, _ = kernels.fresnel(cos_i, cos_t, torch.as_tensor(n1), torch.as_tensor(n2))
+    reflected = tir | (tracer.uniform(tir.numel(), R) < R.detach())
+    tracer.counts["fresnel_reflected"] += (reflected & ~tir).sum()
+    return reflected
+
+
+class Interaction:
+    """What every interaction has: a `kind`, `register(media)` (the media it needs),
+    `on(surface)` (itself for the element with its surface cast, see Element.to) and
+    `apply(bounce, rows, hit)`."""
+
+    kind = None
+    material = None  # what a refracting interaction refracts into
+
+    def register(self, media):
+        pass
+
+    def on(self, surface):
+        return self
+
+    def apply(self, bounce, rows, hit):
+        raise NotImplementedError
+
+
+class Refract(Interaction):
     """Refraction into the element's material through its front (the side its normals
     face) and out into the ambient medium through its back; see `refract_rows`."""
 
@@ -42,10 +71,6 @@ class Refract:
     def register(self, media):
         self.medium = media.add(self.material)
 
-    def on(self, surface):
-        """This interaction for the same element with its surface cast (see Element.to)."""
-        return self
-
     def apply(self, bounce, rows, hit):
         n_from = bounce.index(rows)
         into = torch.where(hit.front, torch.full_like(hit.index, self.medium), torch.zeros_like(hit.index))
@@ -53,42 +78,30 @@ class Refract:
         direction, reflected = refract_rows(bounce, rows, hit.normal, n_from, n_to)
         bounce.set(rows, direction=direction, medium=torch.where(reflected, bounce.medium.index_select(0, rows), into),
                    leaving=hit.index)
-        if getattr(bounce.element_surface, "convex", False):
+        if bounce.element_surface.convex:
             # A ray that leaves a convex solid outward never meets it again on this segment.
             bounce.skip(rows[~hit.front & ~reflected])
 
 
-class Reflect:
+class Reflect(Interaction):
     """A perfect mirror (either side)."""
 
     kind = "reflect"
-
-    def register(self, media):
-        pass
-
-    def on(self, surface):
-        return self
 
     def apply(self, bounce, rows, hit):
         bounce.set(rows, direction=kernels.reflect_direction(bounce.direction.index_select(0, rows), hit.normal))
 
 
-class Absorb:
+class Absorb(Interaction):
     """The ray ends here; its power is counted as absorbed."""
 
     kind = "absorb"
-
-    def register(self, media):
-        pass
-
-    def on(self, surface):
-        return self
 
     def apply(self, bounce, rows, hit):
         bounce.stop(rows, "absorbed")
 
 
-class Detect:
+class Detect(Interaction):
     """The ray ends on the detector; its power is counted and splatted into the image."""
 
     kind = "detect"
@@ -96,15 +109,12 @@ class Detect:
     def __init__(self, detector):
         self.detector = detector
 
-    def register(self, media):
-        pass
-
     def on(self, surface):
         return Detect(surface)
 
     def apply(self, bounce, rows, hit):
         bounce.stop(rows, "detected")
-        bounce.tracer.detect(self.detector, hit.point, bounce.power_of(rows))
+        bounce.tracer.detect(self.detector, rows, hit.point, bounce.power_of(rows))
 
 
 INTERACTIONS = {"refract": Refract, "reflect": Reflect, "absorb": Absorb, "detect": Detect}

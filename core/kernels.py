@@ -289,15 +289,18 @@ def conic_roots(origin, direction, c, k):
     x, y, z = columns(origin)
     L, M, N = columns(direction)
     ck = c * (1.0 + k)
-    F = torch.addcmul(c * torch.addcmul(x * x, y, y), ck * z - 2.0, z)
-    G = N - torch.addcmul(c * torch.addcmul(x * L, y, M), ck * z, N)
+    ckz = ck * z
+    F = torch.addcmul(c * torch.addcmul(x * x, y, y), ckz - 2.0, z)
+    G = N - torch.addcmul(c * torch.addcmul(x * L, y, M), ckz, N)
     H = torch.addcmul(c * torch.addcmul(L * L, M, M), ck * N, N)
     disc = G * G - H * F
     real = disc >= 0
-    q = G + safe_sqrt(disc).copysign(G)
-    t1 = safe_divide(F, q)
+    # Clamping at the smallest normal number keeps sqrt's gradient finite for the misses.
+    q = G + disc.clamp(min=torch.finfo(disc.dtype).tiny).sqrt().copysign(G)
+    zero = q == 0
+    t1 = torch.where(zero, 0.0, F / (q + zero))
     has_two = H != 0
-    t2 = torch.where(has_two, safe_divide(q, torch.where(has_two, H, torch.ones_like(H))), torch.full_like(q, float("inf")))
+    t2 = torch.where(has_two, q / (H + ~has_two), float("inf"))
     return t1, t2, real, q
 
 
@@ -354,22 +357,29 @@ def fresnel(cos_i, cos_t, n1, n2):
     return 0.5 * (rs2 + rp2), 0.5 * factor * (ts * ts + tp * tp), rs2, rp2
 
 
-def refract_unit(direction, normal, n1, n2):
-    """Snell's law for unit `direction` and unit `normal` `[k, 3]` (either orientation),
-    closed form by columns: `(direction [k, 3], tir [k], cos_i [k], cos_t [k])`. The cosines
-    are >= 0; under total internal reflection the direction is the mirror reflection.
+def snell_columns(direction, normal, n1, n2):
+    """Snell's law on columns: unit `direction` and unit `normal` as three `[k]` tensors
+    each (or `[k, 3]`), the normal of either orientation, indices `n1` into `n2` (numbers
+    or `[k]`). Returns `(direction columns, tir [k], cos_i [k], cos_t [k])`, the cosines
+    >= 0; under total internal reflection the direction is the mirror reflection.
     `1 - mu^2 sin^2` is taken as `(1 - mu)(1 + mu) + mu^2 cos^2`, exact near grazing and
     exactly cos^2 for mu = 1 (the ray goes straight on)."""
     L, M, N = columns(direction)
     nx, ny, nz = columns(normal)
     dn = torch.addcmul(torch.addcmul(L * nx, M, ny), N, nz)
-    sign = torch.where(dn > 0, -torch.ones_like(dn), torch.ones_like(dn))  # the normal against the ray
+    sign = torch.where(dn > 0, -1.0, 1.0).to(dn.dtype)  # turns the normal against the ray
     cos_i = dn.abs()
     mu = torch.as_tensor(n1, dtype=dn.dtype, device=dn.device) / torch.as_tensor(n2, dtype=dn.dtype, device=dn.device)
     k = torch.addcmul((1.0 - mu) * (1.0 + mu), mu * mu, cos_i * cos_i)
     tir = k < 0
-    root = safe_sqrt(k)
+    root = k.clamp(min=torch.finfo(k.dtype).tiny).sqrt()
     g = torch.where(tir, 2.0 * cos_i, mu * cos_i - root) * sign
-    scale = torch.where(tir, torch.ones_like(mu * cos_i), mu)
-    out = torch.stack((torch.addcmul(scale * L, g, nx), torch.addcmul(scale * M, g, ny), torch.addcmul(scale * N, g, nz)), -1)
-    return out, tir, cos_i, root
+    scale = torch.where(tir, 1.0, mu)
+    out = (torch.addcmul(scale * L, g, nx), torch.addcmul(scale * M, g, ny), torch.addcmul(scale * N, g, nz))
+    return out, tir, cos_i, torch.where(tir, 0.0, root)
+
+
+def refract_unit(direction, normal, n1, n2):
+    """`snell_columns` for `[k, 3]` unit vectors: `(direction [k, 3], tir, cos_i, cos_t)`."""
+    out, tir, cos_i, cos_t = snell_columns(direction, normal, n1, n2)
+    return torch.stack(out, -1), tir, cos_i, cos_t

@@ -47,8 +47,7 @@ class Scene:
 
     @property
     def dispersive(self):
-        return any(getattr(getattr(e, "material", None), "dispersive", False) or
-                   any(getattr(g, "dispersive", False) for g in getattr(e, "glasses", ())) for e in self.elements)
+        return any(m.dispersive for e in self.elements for m in e.materials())
 
     def to(self, dtype=None, device=None):
         """The scene with every element and the detector in `dtype` on `device`."""

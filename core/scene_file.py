@@ -221,13 +221,6 @@ def _material(reader, interaction):
 MATERIALS = {"glass": "refract", "mirror": "reflect", "absorber": "absorb"}
 
 
-def _normal(reader, name="normal"):
-    normal = reader.get(name, "vector", required=True)
-    if not any(normal):
-        reader.fail(name, "a non-zero vector", normal)
-    return normal
-
-
 def _aperture(reader):
     """An optional clear aperture: `diameter` (and `inner_diameter`) or `size` [w, h]."""
     diameter = reader.get("diameter", "number", low=0.0, low_open=True)
@@ -249,12 +242,12 @@ def _sphere(reader):
 
 
 def _plane(reader):
-    normal = _normal(reader)
+    normal = _direction(reader, "normal")
     return Plane(reader.get("point", "vector", required=True), normal, _aperture(reader), reader.get("up", "vector"))
 
 
 def _rectangle(reader):
-    normal = _normal(reader)
+    normal = _direction(reader, "normal")
     return Mesh.from_triangles(rectangle_triangles(reader.get("center", "vector", required=True), normal,
                                                    reader.get("size", "vector", required=True, size=2, low=0.0, low_open=True),
                                                    reader.get("up", "vector")))
@@ -357,7 +350,7 @@ def _stop(reader, name, color):
     if (diameter is None) == (size is None):
         raise reader.context.error(reader.key("diameter"), "give a stop either 'diameter' or 'size' [w, h] (its opening)",
                                    anchor=reader.path)
-    return Stop(name, reader.get("center", "vector", required=True), _normal(reader), diameter, size, reader.get("up", "vector"), color)
+    return Stop(name, reader.get("center", "vector", required=True), _direction(reader, "normal"), diameter, size, reader.get("up", "vector"), color)
 
 
 # The registry of shapes: name -> reader of its keys. A reader returns a surface (the

@@ -14,6 +14,7 @@ from . import kernels, materials
 from .ray import Rays
 
 ACCOUNTS = ("detected", "absorbed", "escaped", "lost")
+SPECTRAL_MAX = 64  # up to this many distinct wavelengths get a detector image each
 UNITS_PER_MM = {"mm": 1.0, "um": 1e3, "cm": 0.1, "m": 1e-3, "in": 1 / 25.4}
 
 
@@ -34,9 +35,14 @@ class Paths:
 
 @dataclass
 class TraceResult:
+    """`image` `[H, W]` (None without a detector), `paths`, `stats`, and `spectral`: for
+    rays of a few distinct wavelengths, the detector image of each `{wavelength nm: [H, W]}`
+    (their sum is `image`), else None."""
+
     image: Optional[torch.Tensor]
     paths: Optional[Paths]
     stats: dict
+    spectral: Optional[dict] = None
 
 
 class Media:
@@ -55,7 +61,7 @@ class Media:
 
     @property
     def dispersive(self):
-        return any(getattr(m, "dispersive", False) for m in self.items)
+        return any(m.dispersive for m in self.items)
 
 
 class Bounce:
@@ -70,7 +76,7 @@ class Bounce:
         self.medium = tracer.medium
         self.alive = hit.mask.clone()
         self.leaving = hit.index
-        self.skipped = torch.zeros((len(tracer.elements), m), dtype=torch.bool, device=rays.device) if tracer.certify else None
+        self.skipped = torch.zeros((len(tracer.elements), m), dtype=torch.bool, device=rays.device)
         self.element = None
         self.element_surface = None
         self.owned = set()  # the arrays this bounce has copied, which it may write in place
@@ -103,7 +109,7 @@ class Bounce:
     def skip(self, rows):
         """The rays of `rows` are certified not to meet the current element on their next
         segment: the next bounce does not test them against it."""
-        if self.skipped is not None and rows.numel():
+        if rows.numel():
             self.skipped[self.element, rows] = True
 
 
@@ -124,22 +130,27 @@ class Tracer:
             element.register(self.media)
         dtype, device = rays.dtype, rays.device
         self.dtype, self.device = dtype, device
-        self.fresnel, self.absorption, self.certify = fresnel, absorption, True
+        self.fresnel, self.absorption = fresnel, absorption
         self.generator = torch.Generator(device=device).manual_seed(int(seed)) if fresnel else None
         m0 = len(rays)
         if self.media.dispersive and rays.wavelength is None:
-            names = [getattr(m, "name", repr(m)) for m in self.media.items if getattr(m, "dispersive", False)]
+            names = [m.name for m in self.media.items if m.dispersive]
             raise ValueError(f"rays: the scene has a dispersive glass ({', '.join(names)}) but the rays carry no wavelength; "
                              "give Rays(..., wavelength=[m] nm) or use constant indices")
         # Per medium and emitted ray, its index (and absorption per scene unit): computed once.
-        self.wavelength_of = None
-        if self.media.dispersive:
-            # Sources emit blocks of one wavelength: the indices are computed per distinct
-            # wavelength (of consecutive runs), not per ray.
+        # Sources emit blocks of one wavelength: indices (and detector images) are kept per
+        # distinct wavelength of consecutive runs, not per ray.
+        self.wavelength_of = self.wavelengths = None
+        if rays.wavelength is not None:
             w, self.wavelength_of = torch.unique_consecutive(rays.wavelength.detach(), return_inverse=True)
             if w.numel() > m0 // 2:
                 w, self.wavelength_of = rays.wavelength, torch.arange(m0, device=device)
-            self.n_table = torch.stack([_index(mat, w) for mat in self.media.items])  # [media, wavelengths]
+            else:  # runs of the same wavelength apart from each other are one wavelength
+                w, merged = torch.unique(w, return_inverse=True)
+                self.wavelength_of = merged.index_select(0, self.wavelength_of)
+            self.wavelengths = w
+        if self.media.dispersive:
+            self.n_table = torch.stack([_index(mat, self.wavelengths) for mat in self.media.items])  # [media, wavelengths]
         else:
             self.n_table = torch.tensor([float(mat.index()) for mat in self.media.items], dtype=dtype, device=device)
         self.alpha_table = None
@@ -153,9 +164,11 @@ class Tracer:
         self.counts = {k: 0 for k in ("detected", "absorbed", "escaped", "lost", "tir", "fresnel_reflected")}
         self.residual = torch.zeros((), dtype=dtype, device=device)
         self.image = None
+        # One image per wavelength where there are a few (SPECTRAL_MAX), else one in all.
+        groups = 1 if self.wavelengths is None or not 1 < self.wavelengths.numel() <= SPECTRAL_MAX else self.wavelengths.numel()
         if scene.detector is not None:
             width, height = scene.detector.resolution
-            self.image = torch.zeros(height, width, dtype=dtype, device=device)
+            self.image = torch.zeros(groups, height, width, dtype=dtype, device=device)
         self.keeps = None
         self.keeps_paths = bool(keep_paths)
         if keep_paths:
@@ -164,6 +177,7 @@ class Tracer:
         self.segments = []
         self.escape_length = escape_length
         self.ids = torch.arange(m0, device=device)
+        self.wavelength = rays.wavelength  # per emitted ray (indexed by `ids`), or None
         self.medium = torch.zeros(m0, dtype=torch.long, device=device)
         # Each element's bounding box (widened), or None where it has none (an infinite plane).
         self.boxes = []
@@ -190,14 +204,17 @@ class Tracer:
         return self.n_table[medium] if self.n_table.ndim == 1 else self.n_table[medium, 0]
 
     def wavelength_rows(self, rows):
-        """Per row, the column of the index table (its distinct wavelength)."""
+        """Per row, the index of its distinct wavelength (a column of the index table)."""
         return self.wavelength_of.index_select(0, self.ids.index_select(0, rows))
 
     def uniform(self, k, like):
         return torch.rand(k, generator=self.generator, dtype=like.dtype, device=like.device)
 
-    def detect(self, detector, points, power):
-        self.image = self.image + detector.splat(points, power)
+    def detect(self, detector, rows, points, power):
+        """Splat the power of `rows`, landing at `points`, into the image (of its wavelength)."""
+        groups = self.image.shape[0]
+        group = None if groups == 1 else self.wavelength_rows(rows)
+        self.image = self.image + detector.splat(points, power, group, groups)
 
     def note_residual(self, value):
         if value is not None and value.numel():
@@ -217,13 +234,14 @@ class Tracer:
             self.totals["absorbed"] = self.totals["absorbed"] + (power - kept).sum()
             self.power = self.power.index_put((rows,), kept)
 
-    def draw(self, bounce, rows, start, end):
+    def draw(self, rows, start, end):
+        """Keep the segments `start -> end` of the `rows` whose emitted ray is drawn."""
         if self.keeps is None:
             return
         ids = self.ids.index_select(0, rows)
         kept = self.keeps.index_select(0, ids)
         if bool(kept.any()):
-            wavelength = None if bounce.rays.wavelength is None else bounce.rays.wavelength.index_select(0, rows)[kept]
+            wavelength = None if self.wavelength is None else self.wavelength.index_select(0, ids)[kept]
             self.segments.append((start[kept], end[kept], self.power.index_select(0, rows)[kept], ids[kept], wavelength))
 
     # ---------------------------------------------------------------- the loop
@@ -282,7 +300,7 @@ class Tracer:
             hit = _gather(rays, which, hits)
             if self.keeps is not None:
                 end = torch.where(hit.mask.unsqueeze(-1), hit.point, rays.origin + self.escape_length * rays.direction)
-                self.draw(_Light(rays), torch.arange(len(rays), device=self.device), rays.origin, end)
+                self.draw(torch.arange(len(rays), device=self.device), rays.origin, end)
             miss = ~hit.mask
             self.totals["escaped"] = self.totals["escaped"] + self.power[miss].sum()
             self.counts["escaped"] += int(miss.sum())
@@ -295,7 +313,7 @@ class Tracer:
                 if rows.numel() == 0:
                     continue
                 step.element = k
-                step.element_surface = getattr(element, "surface", None)
+                step.element_surface = element.surface
                 element_hit = hit if rows.numel() == len(rays) else hit.select(rows)
                 self.note_residual(element.residual(element_hit.point, element_hit.index))
                 element.interact(step, rows, element_hit)
@@ -312,7 +330,7 @@ class Tracer:
             self.power, self.opl = rays.power, rays.opl
             leaving_element = which.index_select(0, live)
             leaving = step.leaving.index_select(0, live)
-            skipped = None if step.skipped is None else step.skipped[:, live]
+            skipped = step.skipped[:, live]
             self.medium = step.medium.index_select(0, live)
             self.ids = self.ids.index_select(0, live)
         return bounces
@@ -330,13 +348,6 @@ def _put(tensor, rows, values, name, bounce):
         tensor = tensor.clone()
         bounce.owned.add(name)
     return tensor.index_put_((rows,), values)
-
-
-class _Light:
-    """The few fields `Tracer.draw` reads from a bounce, for drawing outside one."""
-
-    def __init__(self, rays):
-        self.rays = rays
 
 
 def _gather(rays, which, hits):
@@ -429,6 +440,10 @@ def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", esc
         "seconds": time.perf_counter() - clock,
     }
     stats["power_balance_error"] = abs(stats["emitted_power"] - sum(totals.values())) / max(stats["emitted_power"], 1e-30)
-    if tracer.image is not None:
-        stats["image_power"] = float(tracer.image.sum().detach())
-    return TraceResult(tracer.image, paths, stats)
+    image, spectral = tracer.image, None
+    if image is not None:
+        if image.shape[0] > 1:
+            spectral = {float(w): im for w, im in zip(tracer.wavelengths.tolist(), image)}
+        image = image.sum(0)
+        stats["image_power"] = float(image.sum().detach())
+    return TraceResult(image, paths, stats, spectral)

@@ -4,7 +4,6 @@
 Python and from Blender's own Python. Every output is written to a temporary file and
 renamed, so an interrupted run never leaves a half-written file over a good one.
 """
-import copy
 import json
 import math
 import os
@@ -77,25 +76,18 @@ def spot(image, detector):
     return {"power": power, "centroid": [cx, cy], "rms_radius": r2 ** 0.5}
 
 
-def spots(scene, result, dtype=torch.float32):
-    """`{wavelength: spot}` on the detector, one entry per wavelength of the scene's sources (for
-    several wavelengths, each traced alone: the image of the whole trace mixes them); {} without
-    a detector. `run` reports them for scenes with a lens element (what focuses a spot)."""
+def spots(scene, result):
+    """`{wavelength: spot}` on the detector: one entry per wavelength of the trace (its
+    per-wavelength images, `result.spectral`), or one for the whole image where the rays
+    carry one wavelength or none; {} without a detector. `run` reports them for scenes with
+    a lens element (what focuses a spot)."""
     if scene.detector is None or result.image is None:
         return {}
-    groups = {}
-    for source in scene.sources:
-        groups.setdefault(float(source.wavelength), []).append(source)
-    if len(groups) == 1:
-        return {f"{next(iter(groups)):g}": spot(result.image, scene.detector)}
-    out = {}
-    for wavelength, sources in groups.items():
-        part = copy.copy(scene)
-        part.sources = sources
-        with torch.no_grad():
-            alone = trace(part, keep_paths=0, dtype=dtype)
-        out[f"{wavelength:g}"] = spot(alone.image, scene.detector)
-    return out
+    if result.spectral is None:
+        wavelengths = {float(s.wavelength) for s in scene.sources}
+        key = f"{wavelengths.pop():g}" if len(wavelengths) == 1 else "all"
+        return {key: spot(result.image, scene.detector)}
+    return {f"{w:g}": spot(image, scene.detector) for w, image in result.spectral.items()}
 
 
 def _spot_figure(found):
@@ -193,7 +185,7 @@ def run(scene=None, out="out", samples=None, resolution=None, draw_rays=None, re
     found = {}
     if result.image is not None and lenses:
         with Stage("spots", log, quiet) as stage:
-            found = spots(scene_obj, result, dtype)
+            found = spots(scene_obj, result)
             stage.figure = _spot_figure(found)
     if render:
         from . import build

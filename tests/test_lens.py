@@ -482,3 +482,18 @@ def test_absorption_in_glass_follows_the_catalogue_transmittance():
         assert stats["detected_power"] == pytest.approx(tau, rel=1e-12)
         assert stats["absorbed_power"] == pytest.approx(1 - tau, rel=1e-9)
         assert stats["power_balance_error"] < 1e-12
+
+
+def test_front_focal_distance_of_a_thick_singlet():
+    """The front focus lies efl (1 - (n - 1) d / (n R2)) in front of the first vertex
+    (the thick-lens formula for FFL, R2 signed), so a symmetric lens has FFL = -BFL."""
+    from core.elements import Lens, paraxial
+    from core.materials import glass
+
+    n = float(glass("N-BK7").index(587.5618))
+    for r1, r2, d in ((50.0, -50.0, 5.0), (40.0, -120.0, 6.0), (30.0, math.inf, 4.0)):
+        p = paraxial(Lens("s", [{"radius": r1}, {"radius": r2}], [d], ["N-BK7"], 20.0))
+        inv_r2 = 0.0 if math.isinf(r2) else 1.0 / r2
+        f = 1.0 / ((n - 1) * (1.0 / r1 - inv_r2 + (n - 1) * d * inv_r2 / (n * r1)))
+        assert float(p["ffl"]) == pytest.approx(-f * (1 + (n - 1) * d * inv_r2 / n), rel=1e-12)
+        assert float(p["front_principal"]) == pytest.approx(float(p["ffl"]) + f, rel=1e-12, abs=1e-12)

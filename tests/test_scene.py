@@ -178,3 +178,27 @@ def test_kept_paths_never_exceed_the_request_and_an_empty_scene_is_refused():
         assert len(paths) == len(kept)
     with pytest.raises(ValueError, match="no optical element and no detector"):
         trace(Scene([PointSource([0.0, 0.0, 0.0], rays=10)], []))
+
+
+def test_per_wavelength_images_are_the_traces_of_each_wavelength_alone():
+    """A trace of three wavelengths keeps one detector image each (`spectral`); each equals
+    the image of its source traced alone, and they sum to the trace's image. Two sources of
+    one wavelength, apart, share an image."""
+    import copy
+
+    from core.scene_file import load_scene
+    from odak_blender.pipeline import builtin_scenes
+
+    scene = load_scene(builtin_scenes()["achromat"])
+    for source in scene.sources:
+        source.count = 900
+    scene.sources.append(copy.copy(scene.sources[0]))  # 486.1 nm again, after the others
+    with torch.no_grad():
+        result = trace(scene, dtype=torch.float64)
+        assert sorted(result.spectral) == pytest.approx([486.1, 587.6, 656.3])
+        assert torch.allclose(sum(result.spectral.values()), result.image, rtol=0, atol=1e-15)
+        for wavelength, image in result.spectral.items():
+            alone = copy.copy(scene)
+            alone.sources = [s for s in scene.sources if abs(s.wavelength - wavelength) < 1e-6]
+            reference = trace(alone, dtype=torch.float64).image  # each source carries its own power
+            assert torch.allclose(image, reference, rtol=1e-12, atol=1e-15)

@@ -36,6 +36,7 @@ class Surface:
 
     smooth = True  # drawn with smooth normals (False: flat faces)
     kind = "surface"  # the name the Blender bridge gives its objects' odak_kind
+    convex = False  # True: a closed convex solid, which a ray leaving it outward never meets again
 
     def intersect(self, rays, leaving=None) -> Hit:
         raise NotImplementedError

@@ -71,6 +71,8 @@ class Sag(Surface):
         if not bool(torch.any(axis != 0)):
             raise ValueError("axis: expected a non-zero vector, got zeros")
         self.right, self.up, self.axis = orthonormal_frame(axis, None if up is None else _checks.points(up, "up", like=like)[0])
+        # The vertex frame is the world's (axis +z, x +x): local coordinates need no rotation.
+        self.identity = bool(self.right[0] == 1) and bool(self.up[1] == 1) and bool(self.axis[2] == 1)
         self.aperture = aperture
         rim = self.rim_radius()
         if rim is not None and aperture is not None and aperture.radius() > rim * (1 + 1e-12):
@@ -106,23 +108,20 @@ class Sag(Surface):
             z, slope = z + a, slope + b
         return z, slope
 
-    def _identity(self):
-        return bool(self.right[0] == 1) and bool(self.up[1] == 1) and bool(self.axis[2] == 1)
-
     def to_local(self, points, vectors=None):
         """Points (and vectors) `[m, 3]` in the vertex frame (x, y, z = along the axis)."""
         frame = torch.stack((self.right, self.up, self.axis), 1)  # columns
         rel = points - self.position
-        local = rel if self._identity() else rel @ frame
+        local = rel if self.identity else rel @ frame
         if vectors is None:
             return local
-        return local, vectors if self._identity() else vectors @ frame
+        return local, vectors if self.identity else vectors @ frame
 
     def vector_to_local(self, vectors):
-        return vectors if self._identity() else vectors @ torch.stack((self.right, self.up, self.axis), 1)
+        return vectors if self.identity else vectors @ torch.stack((self.right, self.up, self.axis), 1)
 
     def to_world(self, vectors):
-        if self._identity():
+        if self.identity:
             return vectors
         return vectors @ torch.stack((self.right, self.up, self.axis), 0)
 
@@ -235,15 +234,23 @@ class Sag(Surface):
 
     def local_normal(self, p):
         """Unit normals `[m, 3]` in the vertex frame at local points on the surface, pointing to -z."""
-        r2 = torch.addcmul(p[:, 0] * p[:, 0], p[:, 1], p[:, 1])
+        return torch.stack(self.normal_columns(*kernels.columns(p)), -1)
+
+    def normal_columns(self, x, y, z):
+        """`local_normal` on columns: three `[m]` tensors in, three out."""
+        r2 = torch.addcmul(x * x, y, y)
         if not self.aspheric_terms:  # the conic's gradient (c x, c y, c (1 + k) z - 1), of length sqrt(1 - k c^2 r^2)
             c, k = self.curvature, self.conic
-            n = torch.stack((c * p[:, 0], c * p[:, 1], c * (1.0 + k) * p[:, 2] - 1.0), -1)
-            return n if float(k.detach()) == 0 else n * torch.rsqrt(1.0 - k * c * c * r2).unsqueeze(-1)
+            n = (c * x, c * y, c * (1.0 + k) * z - 1.0)
+            if float(k.detach()) == 0:
+                return n
+            # (clamped: off the surface, for the misses, the root stays finite)
+            inv = torch.rsqrt((1.0 - k * c * c * r2).clamp(min=torch.finfo(r2.dtype).tiny))
+            return tuple(v * inv for v in n)
         _, slope = self.sag(r2)
         g = 2.0 * slope
-        n = torch.stack((g * p[:, 0], g * p[:, 1], -torch.ones_like(g)), -1)
-        return n * torch.rsqrt(torch.addcmul(torch.ones_like(g), g * g, r2)).unsqueeze(-1)
+        inv = torch.rsqrt(torch.addcmul(torch.ones_like(g), g * g, r2))
+        return g * x * inv, g * y * inv, -inv
 
     def intersect(self, rays, leaving=None):
         o, d = self.to_local(rays.origin, rays.direction)

@@ -49,7 +49,7 @@ def add_element(element, collection=None, detail=None):
     manifold where the piece is a solid (a lens: one per glass), with its glass material
     (the index at 587.6 nm, the element's `color` as a tint) where the piece carries a
     material, else the element's own (mirror, dark absorber). Returns the objects."""
-    color = getattr(element, "color", None)
+    color = element.color
     tint = {} if color is None else {"color": color}
     objects = []
     for name, medium, tessellation in element.drawables(detail):

@@ -114,7 +114,7 @@ def material_for_element(element, name=None):
     mirror for reflect, dark diffuse for absorb and detect; the element's `color`, if any,
     tints the glass or mirror and colours the diffuse surface."""
     name = name or f"{element.name} material"
-    color = getattr(element, "color", None)
+    color = element.color
     if element.kind == "refract":
         return glass_material(element.material, name=name, **({} if color is None else {"color": color}))
     if element.kind == "reflect":
