@@ -10,8 +10,10 @@ the rays start on the plane z = -5 mm at the points of a Vogel (sunflower) spira
 r = 0.9 R sqrt((i + 1/2) / m), theta = i x the golden angle, which covers the disc evenly
 with exactly m rays; a detector plane sits at the paraxial focus (`core.elements.paraxial`).
 
-Timed, for the project (`core.tracer.trace`, prepared `Rays`):
+Timed, for the project (`core.tracer.trace`, prepared `Rays`, traced `--chunk` rays at a time):
   - float64 and float32, forward only, under torch.no_grad();
+  - float64 forward with all the rays in one chunk (what chunking gains: a chunk's
+    columns stay in the cores' caches);
   - float64 forward on one thread (numpy's element-wise kernels, optiland's, use one core);
   - float64 and float32, forward + backward: the lens built with its first radius a 0-d
     tensor that requires grad, the loss the detector image's second moment,
@@ -53,7 +55,7 @@ from core.detector import Detector  # noqa: E402
 from core.elements import Lens, paraxial  # noqa: E402
 from core.ray import Rays  # noqa: E402
 from core.scene import Scene  # noqa: E402
-from core.tracer import trace  # noqa: E402
+from core.tracer import CHUNK, trace  # noqa: E402
 
 # Lens() reads float(...) of its sag at the rim from a radius that may require grad.
 warnings.filterwarnings("ignore", message="Converting a tensor with requires_grad=True to a scalar")
@@ -67,6 +69,7 @@ FILL = 0.9  # the beam's radius over the lens's
 START_Z = -5.0
 DETECTOR_SIZE = 2.0  # mm, square
 DETECTOR_PIXELS = 256
+REST = 0.5  # s between timed cases (see `rounds`)
 HEIGHTS = (0.0, 0.1, 0.3, 0.5, 0.7, 0.8, 0.9)  # of the lens's radius, along y, for the printed agreement
 
 
@@ -247,10 +250,13 @@ class Optiland:
 def rounds(cases, repeats):
     """Best time of each case (a dict of name -> function returning its own seconds or
     None to be timed here), the cases taken in turn, one call each per round, after a
-    warm-up round."""
+    warm-up round. Each case starts after a rest of `REST` seconds: the worker threads of
+    the case before (torch's OpenMP pool, numpy's OpenBLAS in optiland's process) spin
+    for a while after their last task, and would take the cores from the next case."""
     best = {name: math.inf for name in cases}
     for r in range(repeats + 1):
         for name, fn in cases.items():
+            time.sleep(REST)
             start = time.perf_counter()
             own = fn()
             elapsed = own if own is not None else time.perf_counter() - start
@@ -266,13 +272,14 @@ def main():
     parser.add_argument("--optiland-python", default=None, help="an interpreter with optiland 0.6.3 installed")
     parser.add_argument("--busy", action="store_true", help="keep a CPU hog running in the background during the run")
     parser.add_argument("--json", default=None, help="write the figures to this file")
+    parser.add_argument("--chunk", type=int, default=CHUNK, help=f"rays traced at a time (default {CHUNK:,}, the tracer's)")
     args = parser.parse_args()
 
     threads = torch.get_num_threads()
     bfl, z_focus, efl = focus()
     origins = spiral(args.rays)
     report = dict(rays=args.rays, torch=torch.__version__, threads=threads, efl=efl, bfl=bfl, busy=args.busy,
-                  cpus=os.cpu_count(), load_average_start=os.getloadavg(), commit=core_version())
+                  chunk=args.chunk, cpus=os.cpu_count(), load_average_start=os.getloadavg(), commit=core_version())
     print(f"Cemented achromat (radii {RADII}, thickness {THICKNESS}, {GLASS[0]} / {GLASS[1]}, diameter {DIAMETER}):")
     print(f"  paraxial efl {efl:.6f} mm, back focal distance {bfl:.6f} mm; detector at z = {z_focus:.6f} mm")
     print(f"  {args.rays:,} collimated rays at {WAVELENGTH} nm filling {FILL:.0%} of the aperture; torch {torch.__version__}, "
@@ -302,10 +309,10 @@ def main():
         r2 = {dtype: pixel_r2(dtype) for dtype in scenes}
         grads = {}
 
-        def forward(dtype):
+        def forward(dtype, chunk=args.chunk):
             def run():
                 with torch.no_grad():
-                    trace(scenes[dtype], rays[dtype], dtype=dtype)
+                    trace(scenes[dtype], rays[dtype], dtype=dtype, chunk=chunk)
             return run
 
         def forward_one_thread():
@@ -319,7 +326,7 @@ def main():
             def run():
                 radius = torch.tensor(RADII[0], dtype=torch.float64, requires_grad=True)
                 scene = make_scene(make_lens(radius), z_focus)
-                result = trace(scene, rays[dtype], dtype=dtype)
+                result = trace(scene, rays[dtype], dtype=dtype, chunk=args.chunk)
                 loss = (result.image * r2[dtype]).sum()
                 loss.backward()
                 grads[dtype] = (float(loss), float(radius.grad), result.stats["detected_rays"])
@@ -329,6 +336,7 @@ def main():
             "project float64 forward": forward(torch.float64),
             "project float32 forward": forward(torch.float32),
             "project float64 forward, 1 thread": forward_one_thread,
+            "project float64 forward, all rays in one chunk": forward(torch.float64, max(args.rays, 1)),
             "project float64 forward + backward": forward_backward(torch.float64),
             "project float32 forward + backward": forward_backward(torch.float32),
         }

@@ -38,25 +38,26 @@ class Detector(Surface):
         return rectangle_corners(self.center, self.normal, self.size, self.up)
 
     def intersect(self, rays: Rays, leaving=None) -> Hit:
-        """Hits on the rectangle (either side)."""
-        t, den = kernels.plane_intersect(rays.origin, rays.direction, self.center, self.normal)
-        scale = (rays.origin - self.center).abs().amax(-1)
-        ok = (den != 0) & (t > kernels.SELF_HIT_ULPS * kernels.eps(rays.origin) * scale)
-        t = torch.where(ok, t, torch.zeros_like(t))
-        point = rays.at(t)
-        local = point - self.center
-        x, y = kernels.dot3(local, self.right.expand_as(local)), kernels.dot3(local, self.up.expand_as(local))
+        """Hits on the rectangle (either side), found in its own frame (right, up, normal)."""
+        frame = torch.stack((self.right, self.up, self.normal), 1)
+        rel = rays.origin - self.center
+        o, d = rel @ frame, rays.direction @ frame
+        den = d[:, 2]
+        ok = den != 0
+        t = -o[:, 2] / torch.where(ok, den, 1.0)
+        ok = ok & (t > kernels.SELF_HIT_ULPS * kernels.eps(rays.origin) * rel.abs().amax(-1))
+        t = torch.where(ok, t, 0.0)
+        x, y = torch.addcmul(o[:, 0], t, d[:, 0]), torch.addcmul(o[:, 1], t, d[:, 1])
         mask = ok & (x.abs() <= self.size[0] / 2) & (y.abs() <= self.size[1] / 2)
-        t = torch.where(mask, t, torch.full_like(t, float("inf")))
-        normal = self.normal.expand_as(point)
-        index = torch.where(mask, torch.zeros_like(t, dtype=torch.long), torch.full_like(t, -1, dtype=torch.long))
-        return Hit(t, point, normal, mask, mask & (kernels.dot3(rays.direction, normal) < 0), index)
+        point = rays.at(torch.where(mask, t, 0.0))
+        index = torch.where(mask, 0, -1)
+        return Hit(torch.where(mask, t, float("inf")), point, self.normal.expand_as(point), mask, mask & (den < 0), index)
 
     def pixel_coordinates(self, points):
         """Continuous pixel coordinates `(column, row)` `[m]` of points on the plane;
         pixel centres sit at integers, (0, 0) the top-left pixel's centre."""
-        local = points - self.center
-        x, y = kernels.dot3(local, self.right.expand_as(local)), kernels.dot3(local, self.up.expand_as(local))
+        local = (points - self.center) @ torch.stack((self.right, self.up), 1)
+        x, y = local[:, 0], local[:, 1]
         width, height = self.resolution
         column = (x / self.size[0] + 0.5) * width - 0.5
         row = (0.5 - y / self.size[1]) * height - 0.5
@@ -91,7 +92,7 @@ class Detector(Surface):
         return image.view(height, width) if group is None else image.view(groups, height, width)
 
     def residual(self, points, index=None):
-        return kernels.dot3(points - self.center, self.normal).abs()
+        return ((points - self.center) @ self.normal).abs()
 
     def bounds(self):
         c = self.corners()

@@ -285,7 +285,6 @@ class Lens(Element):
         (to reach another surface inside the diameter they cross the first); rays all after
         it, only the last surface or the edge. Others are tested against everything."""
         o, d = self._local(rays.origin, rays.direction)
-        scale = kernels.inf_norm(rays.origin)
         N = len(self.lens_surfaces)
         z_lo, z_hi = self._z_range()
         candidates = range(N)
@@ -302,6 +301,7 @@ class Lens(Element):
                                 torch.where(mask, torch.zeros_like(t, dtype=torch.long), torch.full_like(t, -1, dtype=torch.long)))
         best_t = best_j = None
         vt = self.vertex_t
+        scale = kernels.inf_norm(rays.origin)
         for j in candidates:
             vz, s = vt[j], self.lens_surfaces[j]
             shifted = o if j == 0 else _shift(o, vz)
@@ -465,17 +465,18 @@ class Lens(Element):
                 two = 2.0 * torch.addcmul(torch.addcmul(L * n[0], M, n[1]), Nz, n[2])
                 mirror = (L - two * n[0], M - two * n[1], Nz - two * n[2])
                 out = tuple(torch.where(reflected & ~tir, a, b) for a, b in zip(mirror, out))
-            return (*out, reflected)
+            return (*out, reflected, cos_t)
 
+        cos_t = None  # |cos| of the angle between each ray and the normal where it last refracted
         if refract_first:
             s0 = self.lens_surfaces[0]
-            L, M, Nz, reflected = refract(s0, x, y, z, L, M, Nz, n_of(self.media[0], wl), n_of(self.media[1], wl))
+            L, M, Nz, reflected, cos_t = refract(s0, x, y, z, L, M, Nz, n_of(self.media[0], wl), n_of(self.media[1], wl))
             if bool(reflected.any()):
                 back = reflected.nonzero().squeeze(1)
                 self._write(bounce, rows.index_select(0, back), first, *(v.index_select(0, back) for v in (x, y, z, L, M, Nz)),
                             self.media[0], 0)
                 go = (~reflected).nonzero().squeeze(1)
-                rows, x, y, z, L, M, Nz = (v.index_select(0, go) for v in (rows, x, y, z, L, M, Nz))
+                rows, x, y, z, L, M, Nz, cos_t = (v.index_select(0, go) for v in (rows, x, y, z, L, M, Nz, cos_t))
                 if wl is not None:
                     wl = wl.index_select(0, go)
             if rows.numel() == 0:
@@ -489,7 +490,7 @@ class Lens(Element):
             if s.aspheric_terms:
                 _, again = s.local_intersect(torch.stack((x, y, z - vt[j]), -1), torch.stack((L, M, Nz), -1),
                                              torch.ones_like(rows, dtype=torch.bool))
-            elif float(c.detach()) > 0:
+            elif float(c.detach()) > 0 and not (float(k.detach()) == 0 and self._chords_leave_cap(cos_t, float(c.detach()))):
                 zz = z - vt[j]
                 # The other root (the first is the start itself, ~0).
                 _, t2, real, _ = kernels.conic_roots((x, y, zz), (L, M, Nz), c, k)
@@ -541,19 +542,31 @@ class Lens(Element):
             if start is not None:
                 tracer.draw(rows, start, first.position + first.to_world(torch.stack((x, y, z), -1)))
             # 3. Refract at surface j + 1 into the gap after it (unit vectors, closed form).
-            L2, M2, N2, reflected = refract(nxt, xn, yn, zn, L, M, Nz, n_of(self.media[j + 1], wl), n_of(self.media[j + 2], wl))
+            L2, M2, N2, reflected, cos_t = refract(nxt, xn, yn, zn, L, M, Nz, n_of(self.media[j + 1], wl), n_of(self.media[j + 2], wl))
             if bool(reflected.any()):
                 # The reflected rays stay in gap j + 1, on surface j + 1: handed back.
                 back = reflected.nonzero().squeeze(1)
                 self._write(bounce, rows.index_select(0, back), first, *(v.index_select(0, back) for v in (x, y, z, L2, M2, N2)),
                             self.media[j + 1], j + 1)
                 go = (~reflected).nonzero().squeeze(1)
-                rows, x, y, z, L2, M2, N2 = (v.index_select(0, go) for v in (rows, x, y, z, L2, M2, N2))
+                rows, x, y, z, L2, M2, N2, cos_t = (v.index_select(0, go) for v in (rows, x, y, z, L2, M2, N2, cos_t))
                 if wl is not None:
                     wl = wl.index_select(0, go)
             L, M, Nz = L2, M2, N2
             if rows.numel() == 0:
                 return
+
+    def _chords_leave_cap(self, cos_t, c):
+        """True when no ray just refracted into a spherical surface of curvature c > 0 (the
+        cosines `cos_t` of its angles with the normal) can meet that surface again inside
+        the aperture. A chord of a sphere leaving a point at angle theta to the inward
+        normal spans a central angle of pi - 2 theta; the cap of the aperture spans
+        alpha = asin(R c) on either side of the axis, so the chord's far end is beyond the
+        cap wherever pi - 2 theta - alpha > alpha, that is cos(theta) > sin(alpha) (with a
+        margin of 1e-6 for rounding)."""
+        if cos_t is None or cos_t.numel() == 0:
+            return cos_t is not None
+        return float(cos_t.detach().min()) > (self.diameter / 2) * c + 1e-6
 
     def _write(self, bounce, rows, first, x, y, z, L, M, Nz, medium, leaving):
         """The state of `rows` after the lens: local columns to world points and directions."""

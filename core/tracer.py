@@ -15,6 +15,10 @@ from .ray import Rays
 
 ACCOUNTS = ("detected", "absorbed", "escaped", "lost")
 SPECTRAL_MAX = 64  # up to this many distinct wavelengths get a detector image each
+# Rays traced together: big enough that Python's per-operation cost is small beside the
+# arithmetic, small enough that a chunk's columns stay in the cores' L2 caches. Measured
+# on the achromat (benchmarks/bench_lens.py --chunks): see README's lens table.
+CHUNK = 131072
 UNITS_PER_MM = {"mm": 1.0, "um": 1e3, "cm": 0.1, "m": 1e-3, "in": 1 / 25.4}
 
 
@@ -176,9 +180,8 @@ class Tracer:
             self.keeps[torch.arange(min(keep_paths, m0), device=device) * m0 // min(keep_paths, m0)] = True
         self.segments = []
         self.escape_length = escape_length
-        self.ids = torch.arange(m0, device=device)
+        self.ids = self.medium = None  # per chunk (see `run`)
         self.wavelength = rays.wavelength  # per emitted ray (indexed by `ids`), or None
-        self.medium = torch.zeros(m0, dtype=torch.long, device=device)
         # Each element's bounding box (widened), or None where it has none (an infinite plane).
         self.boxes = []
         for element in self.elements:
@@ -280,9 +283,12 @@ class Tracer:
             hits.append((rows, hit))
         return which, hits
 
-    def run(self, rays, max_bounces):
+    def run(self, rays, max_bounces, first=0):
+        """Trace `rays`, the emitted rays `first ...` (their ids), to the end."""
         m0 = len(rays)
         self.power, self.opl = rays.power, rays.opl
+        self.ids = torch.arange(first, first + m0, device=self.device)
+        self.medium = torch.zeros(m0, dtype=torch.long, device=self.device)
         leaving_element = torch.full((m0,), -1, dtype=torch.long, device=self.device)
         leaving = torch.full((m0,), -1, dtype=torch.long, device=self.device)
         skipped = None
@@ -393,7 +399,7 @@ def _index(material, wavelength):
     return torch.as_tensor(n, dtype=wavelength.dtype, device=wavelength.device).expand_as(wavelength)
 
 
-def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", escape_length=None):
+def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", escape_length=None, chunk=CHUNK):
     """Follow the rays of `scene` (or the given `rays`) until they are absorbed, detected,
     leave the scene, or exceed `scene.max_bounces`.
 
@@ -404,7 +410,9 @@ def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", esc
     absorbers, stops, lens edges and the detector stop rays; the detector accumulates
     power into an image by bilinear splatting. Differentiable end to end.
     `keep_paths`: how many of the emitted rays (evenly spaced) keep their segments for
-    drawing; 0 keeps none and costs nothing. Returns a `TraceResult` (image `[H, W]` or
+    drawing; 0 keeps none and costs nothing. `chunk`: how many rays are traced at a time
+    (the images and statistics of the chunks are summed; the result does not depend on it,
+    except for the Fresnel roulette's draws). Returns a `TraceResult` (image `[H, W]` or
     None, paths or None, stats).
     """
     clock = time.perf_counter()
@@ -419,7 +427,14 @@ def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", esc
     if escape_length is None:
         escape_length = 2.0 * float(max(rays.origin.abs().max(), 1.0)) if m0 else 1.0
     tracer = Tracer(scene, rays, keep_paths, escape_length, scene.fresnel, scene.absorption, scene.seed, scene.unit)
-    bounces = tracer.run(rays, scene.max_bounces)
+    chunk = int(chunk)
+    if chunk < 1:
+        raise ValueError(f"chunk: expected a number of rays >= 1, got {chunk}")
+    bounces = 0
+    for first in range(0, m0, chunk):
+        part = rays if m0 <= chunk else Rays(*(None if v is None else v[first:first + chunk] for v in
+                                                (rays.origin, rays.direction, rays.wavelength, rays.power, rays.opl)))
+        bounces = max(bounces, tracer.run(part, scene.max_bounces, first))
     paths = None
     if keep_paths:
         s = tracer.segments

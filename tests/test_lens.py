@@ -497,3 +497,62 @@ def test_front_focal_distance_of_a_thick_singlet():
         f = 1.0 / ((n - 1) * (1.0 / r1 - inv_r2 + (n - 1) * d * inv_r2 / (n * r1)))
         assert float(p["ffl"]) == pytest.approx(-f * (1 + (n - 1) * d * inv_r2 / n), rel=1e-12)
         assert float(p["front_principal"]) == pytest.approx(float(p["ffl"]) + f, rel=1e-12, abs=1e-12)
+
+
+# ----------------------------------------------------------------------------- chunks and certificates
+def test_a_chunked_trace_equals_the_trace_of_all_rays_at_once():
+    """Images (per wavelength too), statistics and kept paths do not depend on how many
+    rays are traced at a time: 3 wavelengths, rays that miss, a chunk that does not divide
+    the ray count."""
+    lens = make_lens(ACHROMAT)
+    scene = Scene(sources=[], elements=[lens], detector=Detector([0.0, 0.0, 60.0], [0.0, 0.0, -1.0], [4.0, 4.0], (16, 16)))
+    o, d = oblique(np.linspace(0.0, 16.0, 101), 1.0)
+    wl = np.repeat(WAVELENGTHS, 34)[:101]
+    rays = Rays(torch.tensor(o), torch.tensor(d), wavelength=torch.tensor(wl))
+    whole = trace(scene, rays=rays, dtype=F64, keep_paths=101, chunk=1000)
+    parts = trace(scene, rays=rays, dtype=F64, keep_paths=101, chunk=7)
+    assert whole.stats["detected_rays"] > 0 and whole.stats["absorbed_rays"] + whole.stats["escaped_rays"] > 0
+    assert torch.allclose(parts.image, whole.image, rtol=1e-12, atol=1e-15)
+    for w in whole.spectral:
+        assert torch.allclose(parts.spectral[w], whole.spectral[w], rtol=1e-12, atol=1e-15)
+    for key in ("detected_rays", "absorbed_rays", "escaped_rays", "bounces"):
+        assert parts.stats[key] == whole.stats[key], key
+    assert parts.stats["detected_power"] == pytest.approx(whole.stats["detected_power"], rel=1e-12)
+    order = lambda p: np.lexsort(to64(p.end).T)  # noqa: E731
+    assert np.array_equal(to64(parts.paths.end)[order(parts.paths)], to64(whole.paths.end)[order(whole.paths)])
+    with pytest.raises(ValueError, match="chunk"):
+        trace(scene, rays=rays, dtype=F64, chunk=0)
+
+
+@pytest.mark.parametrize("radius, diameter", [(33.3, 25.4), (6.0, 11.0), (5.0, 9.99)])
+def test_chords_certified_to_leave_the_cap_do_leave_it(radius, diameter):
+    """The lens skips the search for a second hit on a convex surface when every ray just
+    refracted into it makes cos(theta) > sin(alpha) with the normal (alpha the cap's half
+    angle). Checked against the closed-form second intersection with the sphere in
+    float64, for rays at every point of the cap and at every allowed angle."""
+    lens = Lens("l", [{"radius": radius}, {"radius": -radius}], [diameter], ["N-BK7"], diameter)
+    c, R = 1.0 / radius, diameter / 2
+    g = np.random.default_rng(3)
+    m = 20000
+    r = R * np.sqrt(g.uniform(0, 1, m))
+    phi = g.uniform(0, 2 * np.pi, m)
+    x, y = r * np.cos(phi), r * np.sin(phi)
+    z = radius - np.sqrt(radius ** 2 - r ** 2)
+    p = np.stack((x, y, z), 1)
+    inward = (np.array([0.0, 0.0, radius]) - p) / radius
+    # Directions at angles up to the bound (and some beyond it) to the inward normal.
+    sin_alpha = R * c
+    cos_t = g.uniform(0.0, 1.0, m)
+    helper = np.cross(inward, g.normal(size=(m, 3)))
+    helper /= np.linalg.norm(helper, axis=1, keepdims=True)
+    d = cos_t[:, None] * inward + np.sqrt(1 - cos_t ** 2)[:, None] * helper
+    # The other end of the chord: p + t d with t = 2 (d . inward) radius.
+    q = p + (2 * cos_t * radius)[:, None] * d
+    on_cap = (q[:, 0] ** 2 + q[:, 1] ** 2 <= R * R) & (q[:, 2] <= radius)
+    certified = cos_t > sin_alpha + 1e-6
+    assert not np.any(on_cap & certified)
+    if sin_alpha > 0.9:
+        assert np.any(on_cap)  # the bound is not idle: steep chords inside a deep cap do come back
+    # The lens's own check agrees with the bound, chunk by chunk.
+    assert lens._chords_leave_cap(torch.tensor(cos_t[certified]), c)
+    assert not lens._chords_leave_cap(torch.tensor(cos_t), c) or not np.any(on_cap)

@@ -238,15 +238,16 @@ class Sag(Surface):
 
     def normal_columns(self, x, y, z):
         """`local_normal` on columns: three `[m]` tensors in, three out."""
-        r2 = torch.addcmul(x * x, y, y)
         if not self.aspheric_terms:  # the conic's gradient (c x, c y, c (1 + k) z - 1), of length sqrt(1 - k c^2 r^2)
             c, k = self.curvature, self.conic
             n = (c * x, c * y, c * (1.0 + k) * z - 1.0)
             if float(k.detach()) == 0:
                 return n
+            r2 = torch.addcmul(x * x, y, y)
             # (clamped: off the surface, for the misses, the root stays finite)
             inv = torch.rsqrt((1.0 - k * c * c * r2).clamp(min=torch.finfo(r2.dtype).tiny))
             return tuple(v * inv for v in n)
+        r2 = torch.addcmul(x * x, y, y)
         _, slope = self.sag(r2)
         g = 2.0 * slope
         inv = torch.rsqrt(torch.addcmul(torch.ones_like(g), g * g, r2))
