@@ -361,10 +361,10 @@ class ODAK_OT_trace(bpy.types.Operator):
         except reading.SceneError as error:
             return _fail(self, str(error))
         settings = context.scene.odak
-        keep = max(0, int(settings.draw_rays))  # the trace keeps min(keep, rays) evenly spaced rays
+        keep = max(0, int(settings.draw_rays))  # drawn rays spread over each source's sampling
         try:
             with stack.torch.no_grad():
-                result = stack.scene.trace(built.scene, keep_paths=keep)
+                result = stack.scene.trace(built.scene, keep_paths=built.scene.drawn_rays(keep) if keep else 0)
         except (ValueError, RuntimeError) as error:
             return _fail(self, f"the trace failed: {error}")
         stats = result.stats

@@ -3,6 +3,8 @@
 Every public function converts its inputs here, so that a bad input fails with a
 message naming the argument, the expected shape and what came in.
 """
+import re
+
 import torch
 
 
@@ -22,12 +24,48 @@ def as_tensor(value, name, like=None, dtype=None):
             return torch.as_tensor(value, dtype=dtype or like.dtype, device=like.device)
         return torch.as_tensor(value, dtype=dtype or torch.get_default_dtype())
     except (TypeError, ValueError, RuntimeError) as error:
-        raise TypeError(f"{name}: expected a tensor or a nested list of numbers, got {type(value).__name__} ({error})") from None
+        raise TypeError(f"{name}: expected a tensor or a nested list of numbers, got a {type(value).__name__} ({error})") from None
 
 
-def shape_error(name, expected, value):
-    got = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
-    return ValueError(f"{name}: expected shape {expected}, got {got}")
+# Splits "[3] or [m, 3]" and "a number, [m] or [m, 1]" at the commas and "or"s outside brackets.
+_ALTERNATIVES = re.compile(r"(?:, | or )(?![^\[]*\])")
+_SHAPE_WITH_WORDS = re.compile(r"(\[[^\]]*\])(?: (.+))?$")
+
+
+def expected_shapes(expected):
+    """The phrase for the shapes an argument may have: ("a number", "[4]", "[4, 1]") ->
+    "a number, a [4] or a [4, 1] tensor".
+
+    `expected`: the alternatives, a sequence of strings or one string that separates them
+    with ", " and " or " ("[3] or [m, 3]"). A shape is written in brackets and may carry
+    a word after it ("[F, 3] integers" -> "a [F, 3] tensor of integers"); anything else
+    ("a number") is kept as it is."""
+    parts = _ALTERNATIVES.split(expected) if isinstance(expected, str) else list(expected)
+    words = []
+    for i, part in enumerate(parts):
+        shape = _SHAPE_WITH_WORDS.match(part.strip())
+        if shape is None:
+            words.append(part.strip())
+        elif i == len(parts) - 1:
+            words.append(f"a {shape.group(1)} tensor" + (f" of {shape.group(2)}" if shape.group(2) else ""))
+        else:
+            words.append(f"a {shape.group(1)}" + (f" tensor of {shape.group(2)}" if shape.group(2) else ""))
+    return words[0] if len(words) == 1 else ", ".join(words[:-1]) + " or " + words[-1]
+
+
+def shape_of(value):
+    """What came in, for a message: "shape [5, 2]" for a tensor, else "a str" (its type)."""
+    if isinstance(value, torch.Tensor):
+        return f"shape [{', '.join(str(n) for n in value.shape)}]"
+    return f"a {type(value).__name__}"
+
+
+def shape_error(name, expected, value, note=None):
+    """The ValueError for an argument of the wrong shape, in the one form every shape
+    error of the core has: "NAME: expected a [3] or a [m, 3] tensor, got shape [5, 2]"
+    (`expected` as `expected_shapes` takes it; `note`, a hint added in parentheses)."""
+    hint = f" ({note})" if note else ""
+    return ValueError(f"{name}: expected {expected_shapes(expected)}{hint}, got {shape_of(value)}")
 
 
 def points(value, name, like=None):
@@ -37,7 +75,7 @@ def points(value, name, like=None):
         return value.unsqueeze(0)
     if value.ndim == 2 and value.shape[1] == 3:
         return value
-    raise shape_error(name, "[3] or [m, 3]", value)
+    raise shape_error(name, ("[3]", "[m, 3]"), value)
 
 
 def rays(value, name="ray"):
@@ -47,7 +85,7 @@ def rays(value, name="ray"):
         return value.unsqueeze(0)
     if value.ndim == 3 and tuple(value.shape[1:]) == (2, 3):
         return value
-    raise shape_error(name, "[2, 3] or [m, 2, 3]", value)
+    raise shape_error(name, ("[2, 3]", "[m, 2, 3]"), value)
 
 
 def per_ray(value, name, m, like):
@@ -58,7 +96,7 @@ def per_ray(value, name, m, like):
     if value.ndim == 0:
         value = value.reshape(1)
     if value.ndim != 1 or value.shape[0] not in (1, m):
-        raise shape_error(name, f"a number, [{m}] or [{m}, 1]", value)
+        raise shape_error(name, ("a number", f"[{m}]", f"[{m}, 1]"), value)
     return value.expand(m) if value.shape[0] == 1 else value
 
 
@@ -66,7 +104,7 @@ def broadcast_rows(name_a, a, name_b, b):
     """Broadcast two row batches `[ma, ...]`, `[mb, ...]` where one of ma, mb is 1 or both agree."""
     ma, mb = a.shape[0], b.shape[0]
     if ma != mb and 1 not in (ma, mb):
-        raise ValueError(f"{name_a} has {ma} rows and {name_b} has {mb}: expected equal counts, or one of them 1")
+        raise ValueError(f"{name_a}, {name_b}: expected as many rows in each, or one row in either, got {ma} and {mb} rows")
     m = max(ma, mb)
     return a.expand(m, *a.shape[1:]), b.expand(m, *b.shape[1:])
 
@@ -77,7 +115,7 @@ def triangles(value, name="triangles"):
     if value.ndim == 2 and tuple(value.shape) == (3, 3):
         value = value.unsqueeze(0)
     if value.ndim != 3 or tuple(value.shape[1:]) != (3, 3):
-        raise shape_error(name, "[3, 3] or [T, 3, 3]", value)
+        raise shape_error(name, ("[3, 3]", "[T, 3, 3]"), value)
     return value
 
 

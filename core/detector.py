@@ -7,6 +7,10 @@ from .ray import Hit, Rays
 from .surfaces.base import Surface, Tessellation
 
 
+MAX_SIDE = 8192
+MAX_PIXELS = MAX_SIDE * MAX_SIDE  # a detector image beyond this is refused up front
+
+
 class Detector(Surface):
     """A `size = (width, height)` rectangle centred at `center`, facing along `normal`,
     with an image of `resolution = (W, H)` pixels. Row 0 is the `up` edge; columns run
@@ -31,6 +35,9 @@ class Detector(Surface):
             raise ValueError(f"resolution: expected two positive integers (W, H), got {resolution!r}") from None
         if width < 1 or height < 1:
             raise ValueError(f"resolution: expected two positive integers (W, H), got {resolution!r}")
+        if width * height > MAX_PIXELS:
+            raise ValueError(f"resolution: {width}x{height} is {width * height:,} pixels; the limit is {MAX_PIXELS:,} "
+                             f"({MAX_SIDE}x{MAX_SIDE}, an image of {MAX_PIXELS * 8 / 2 ** 30:.1f} GiB in float64)")
         self.resolution = (width, height)
 
     def corners(self):

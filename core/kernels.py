@@ -152,6 +152,22 @@ def plane_intersect(origin, direction, point, normal):
     return torch.where(den != 0, t, torch.full_like(t, float("nan"))), den
 
 
+def broadcast_shape(*shapes):
+    """The shape that tensors of `shapes` broadcast to, by torch's rules (a `torch.Size`).
+
+    Worked out here in plain Python: `torch.broadcast_shapes` goes through
+    `torch._refs`, whose first use imports sympy (about 0.4 s, once per process) for
+    symbolic shapes that a ray batch never has."""
+    size = [1] * max((len(s) for s in shapes), default=0)
+    for s in shapes:
+        for i, n in enumerate(s, len(size) - len(s)):
+            if n != 1 and size[i] != n:
+                if size[i] != 1:
+                    raise RuntimeError(f"shapes {', '.join(str(list(t)) for t in shapes)} do not broadcast together")
+                size[i] = n
+    return torch.Size(size)
+
+
 def triangle_intersect(origin, direction, v0, v1, v2):
     """Watertight ray/triangle intersection (Woop, Benthin and Wald, JCGT 2(1), 2013).
 
@@ -164,7 +180,7 @@ def triangle_intersect(origin, direction, v0, v1, v2):
     no hit in front), barycentric weights of v0, v1, v2, and the hit mask. Degenerate
     (zero-area) triangles and rays in the triangle's plane are misses.
     """
-    shape = torch.broadcast_shapes(origin.shape, direction.shape, v0.shape, v1.shape, v2.shape)
+    shape = broadcast_shape(origin.shape, direction.shape, v0.shape, v1.shape, v2.shape)
     direction = direction.expand(shape)
     kz = direction.abs().argmax(-1, keepdim=True)
     kx = (kz + 1) % 3

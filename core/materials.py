@@ -10,6 +10,7 @@ plus Malitson's fused silica. `glass(name)` finds one; `GLASSES` maps every name
 on first use.
 """
 import difflib
+import gc
 import json
 import pathlib
 from collections import Counter
@@ -201,9 +202,19 @@ class _Glasses(Mapping):
 
     def _load(self):
         if self._by_key is None:
-            data = json.loads(self._path.read_text(encoding="utf-8"))
-            cats = data["catalogues"]
-            glasses = [_from_entry(e, key) for key, cat in cats.items() for e in cat["glasses"]] + [FUSED_SILICA]
+            # The parse makes some 13,000 lists and dicts and 500 glasses, none in a
+            # reference cycle; with the collector on, they set off the process's first
+            # full collection, over the 170,000 objects of `import torch` (0.1 to 0.2 s,
+            # most of a first glass() call). The collector stays off for the parse only.
+            collecting = gc.isenabled()
+            gc.disable()
+            try:
+                data = json.loads(self._path.read_text(encoding="utf-8"))
+                cats = data["catalogues"]
+                glasses = [_from_entry(e, key) for key, cat in cats.items() for e in cat["glasses"]] + [FUSED_SILICA]
+            finally:
+                if collecting:
+                    gc.enable()
             count = Counter(g.name for g in glasses)
             self.catalogues = tuple(cats)
             self.all = tuple(glasses)

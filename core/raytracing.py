@@ -2,9 +2,10 @@
 
 A ray batch is `[m, 2, 3]` (start points, direction cosines), a normal `[m, 2, 3]`
 (point, unit normal), a triangle `[3, 3]`, a sphere `[m, 4]`; angles are in degrees.
-Each function is a thin adapter over `core.kernels`; see SPEC.md for where this
-contract corrects Odak (propagation keeps the direction, the sphere is solved in
-closed form, a hit behind the start is no hit, refraction never loops).
+Each function is a thin adapter over `core.kernels`; docs/API.md is the reference for
+every function here and says where this module departs from Odak (propagation keeps
+the direction, the sphere is solved in closed form, a hit behind the start is no hit,
+refraction never loops).
 """
 import weakref
 
@@ -66,7 +67,7 @@ def _spheres(sphere, m, like):
     if sphere.ndim == 1 and sphere.shape[0] == 4:
         sphere = sphere.unsqueeze(0)
     if sphere.ndim != 2 or sphere.shape[1] != 4 or sphere.shape[0] not in (1, m):
-        raise _checks.shape_error("sphere", f"[4], [1, 4] or [{m}, 4]", sphere)
+        raise _checks.shape_error("sphere", ("[4]", "[1, 4]", f"[{m}, 4]"), sphere)
     return sphere
 
 
@@ -112,7 +113,7 @@ def center_of_triangle(triangle):
 def _triangles(value, name):
     value = _checks.as_tensor(value, name)
     if value.ndim not in (2, 3) or tuple(value.shape[-2:]) != (3, 3):
-        raise _checks.shape_error(name, "[3, 3] or [T, 3, 3]", value)
+        raise _checks.shape_error(name, ("[3, 3]", "[T, 3, 3]"), value)
     return value
 
 
@@ -131,7 +132,7 @@ def _one_triangle(triangle, name="triangle"):
     triangle = _triangles(triangle, name)
     if triangle.ndim == 3:
         if triangle.shape[0] != 1:
-            raise _checks.shape_error(name, "[3, 3] or [1, 3, 3] (use intersect_w_mesh for many)", triangle)
+            raise _checks.shape_error(name, ("[3, 3]", "[1, 3, 3]"), triangle, note="intersect_w_mesh takes many triangles")
         triangle = triangle[0]
     return triangle
 
@@ -306,14 +307,14 @@ class planar_mesh:
         like = torch.empty(0, dtype=dtype, device=self.device)
         self.size = _checks.as_tensor(size, "size", like=like).to(self.device, dtype).reshape(-1)
         if self.size.shape[0] != 2:
-            raise _checks.shape_error("size", "[2]", self.size)
+            raise _checks.shape_error("size", ("[2]",), self.size)
         try:
             n = number_of_meshes.tolist() if isinstance(number_of_meshes, torch.Tensor) else list(number_of_meshes)
             self.number_of_meshes = [int(n[0]), int(n[1])]
             if len(n) != 2 or min(self.number_of_meshes) < 1 or any(float(a) != int(a) for a in n):
                 raise ValueError
         except (TypeError, ValueError, IndexError):
-            raise ValueError(f"number_of_meshes: expected two positive integers, got {number_of_meshes!r}") from None
+            raise ValueError(f"number_of_meshes: expected two integers >= 1, got {number_of_meshes!r}") from None
         self.angles = _checks.as_tensor(angles, "angles", like=like).to(self.device, dtype).reshape(1, 3)
         self.offset = _checks.as_tensor(offset, "offset", like=like).to(self.device, dtype).reshape(1, 3)
         self.init_heights(heights)
@@ -327,7 +328,8 @@ class planar_mesh:
         else:
             heights = _checks.as_tensor(heights, "heights")
             if tuple(heights.shape) not in ((n0 + 1, n1 + 1, 1), (n0 + 1, n1 + 1)):
-                raise _checks.shape_error("heights", f"[{n0 + 1}, {n1 + 1}, 1] (grid points, one more than number_of_meshes)", heights)
+                raise _checks.shape_error("heights", (f"[{n0 + 1}, {n1 + 1}, 1]", f"[{n0 + 1}, {n1 + 1}]"), heights,
+                                          note="one height per grid point: number_of_meshes + 1 per side")
             heights = heights.to(self.device)
             if not heights.is_leaf:
                 heights = heights.detach().clone()

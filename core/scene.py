@@ -56,10 +56,54 @@ class Scene:
         out.detector = None if self.detector is None else self.detector.to(dtype, device)
         return out
 
-    def emit(self, dtype=torch.float32, device="cpu"):
-        track = self.dispersive or self.absorption
-        batches = [s.emit(dtype, device, track_wavelength=track) for s in self.sources]
-        if not batches:
+    def ray_count(self):
+        """How many rays the sources emit in all."""
+        return sum(s.emitted() for s in self.sources)
+
+    def emit(self, dtype=torch.float32, device="cpu", start=0, stop=None):
+        """The sources' rays, one source after another; with `start` and `stop` the rays
+        `start ... stop - 1` of them only (what a trace streams, chunk by chunk)."""
+        if not self.sources:
             raise ValueError("sources: the scene has no light source")
+        track = self.dispersive or self.absorption
+        stop = self.ray_count() if stop is None else stop
+        batches, offset = [], 0
+        for s in self.sources:
+            n = s.emitted()
+            lo, hi = max(start - offset, 0), min(stop - offset, n)
+            if lo < hi:
+                batches.append(s.emit(dtype, device, track_wavelength=track, start=lo, stop=hi))
+            offset += n
+        if not batches:
+            raise ValueError(f"start, stop: expected a range within 0..{self.ray_count()}, got {start}, {stop}")
+        if len(batches) == 1:
+            return batches[0]
         cat = lambda name: None if getattr(batches[0], name) is None else torch.cat([getattr(b, name) for b in batches])
         return Rays(cat("origin"), cat("direction"), wavelength=cat("wavelength"), power=cat("power"))
+
+    def drawn_rays(self, k):
+        """Ids `[min(k, ray_count())]` (sorted) of `k` emitted rays to draw, for
+        `trace(keep_paths=...)`: `k` is shared among the sources in proportion to the rays
+        they emit (largest remainders), and each source picks its share spread evenly over
+        its own sampling (`drawn_rays` of the source, source j of J as part j of J: sources
+        that emit the same rays at different wavelengths draw rays side by side); ids count
+        the sources' rays one source after another, as `emit` gives them."""
+        if isinstance(k, bool) or not hasattr(k, "__index__") or int(k) < 0:
+            raise ValueError(f"k: expected a number of drawn rays >= 0, got {k!r}")
+        k = int(k)
+        counts = [s.emitted() for s in self.sources]
+        total = sum(counts)
+        k = min(k, total)
+        shares = [k * c // total for c in counts] if total else []
+        order = sorted(range(len(counts)), key=lambda i: (-(k * counts[i] % total), i)) if total else []
+        for i in order[:k - sum(shares)]:
+            shares[i] += 1
+        picks, offset = [], 0
+        for j, (source, count, share) in enumerate(zip(self.sources, counts, shares)):
+            picks.append(source.drawn_rays(share, j, len(counts)) + offset)
+            offset += count
+        return torch.cat(picks) if picks else torch.zeros(0, dtype=torch.long)
+
+    def extreme_origins(self, dtype=torch.float32, device="cpu"):
+        """`[k, 3]` origins among which is the farthest of all the sources' rays from the world origin."""
+        return torch.cat([s.emit(dtype, device, start=i, stop=i + 1).origin for s in self.sources for i in s.extreme_indices()])

@@ -17,7 +17,7 @@ from .detector import Detector
 from .interactions import INTERACTIONS
 from .elements import Element, Lens, Stop
 from .scene import Light, Scene
-from .sources import CollimatedSource, ConeSource, PointSource
+from .sources import MAX_RAYS, CollimatedSource, ConeSource, PointSource
 from .geometry import prism_triangles, rectangle_triangles
 from .surfaces import Circular, Mesh, Plane, Rectangular, Sphere
 
@@ -380,7 +380,7 @@ def _element(reader, index):
 
 def _source(reader):
     kind = reader.get("type", "choice", required=True, choices=("point", "cone", "collimated"))
-    common = dict(rays=reader.get("rays", "integer", default=1000, low=1, high=50_000_000),
+    common = dict(rays=reader.get("rays", "integer", default=1000, low=1, high=MAX_RAYS),
                   wavelength=reader.get("wavelength", "number", default=550.0, low=100.0, high=20000.0),
                   power=reader.get("power", "number", default=1.0, low=0.0))
     if kind == "point":
@@ -445,10 +445,14 @@ def parse_scene(data, filename=None, text=None):
     if "detector" in data:
         r = _Reader(data["detector"], "detector", context)
         normal = _direction(r, "normal")
-        detector = Detector(r.get("center", "vector", required=True), normal,
-                            r.get("size", "vector", required=True, size=2, low=0.0, low_open=True),
-                            tuple(r.get("resolution", "vector", default=[128, 128], size=2, integer=True, low=1)),
-                            up=r.get("up", "vector"))
+        resolution = tuple(r.get("resolution", "vector", default=[128, 128], size=2, integer=True, low=1))
+        try:
+            detector = Detector(r.get("center", "vector", required=True), normal,
+                                r.get("size", "vector", required=True, size=2, low=0.0, low_open=True),
+                                resolution, up=r.get("up", "vector"))
+        except ValueError as error:
+            key = str(error).split(":")[0]
+            raise context.error(f"detector.{key}", str(error).split(": ", 1)[-1]) from None
         r.done()
     camera = _camera(_Reader(data["camera"], "camera", context)) if "camera" in data else None
     lights = []
@@ -463,7 +467,14 @@ def parse_scene(data, filename=None, text=None):
         r = _Reader(data["render"], "render", context)
         render = dict(samples=r.get("samples", "integer", default=32, low=1, high=100_000), seed=r.get("seed", "integer", default=0, low=0),
                       draw_rays=r.get("draw_rays", "integer", default=200, low=0), ray_radius=r.get("ray_radius", "number", default=0.01, low=0.0, low_open=True),
-                      background=tuple(r.get("background", "vector", default=[0.05, 0.05, 0.05], low=0.0)))
+                      background=tuple(r.get("background", "vector", default=[0.3, 0.32, 0.36], low=0.0)),
+                      world=r.get("world", "choice", default="studio", choices=("studio", "uniform")),
+                      world_up=tuple(r.get("world_up", "vector", default=[0.0, 0.0, 1.0])),
+                      denoise=r.get("denoise", "boolean", default=True),
+                      clamp=r.get("clamp", "number", default=4.0, low=0.0),
+                      detector_image=r.get("detector_image", "choice", default="color", choices=("color", "intensity")))
+        if not any(render["world_up"]):
+            r.fail("world_up", "a non-zero vector", list(render["world_up"]))
         r.done()
     return Scene(sources, elements, detector, camera, lights, ambient, max_bounces, name, render, fresnel, absorption, seed, unit)
 

@@ -8,34 +8,166 @@ from .geometry import orthonormal_frame
 from .ray import Rays
 
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
+# Rays per source: a trace streams them in chunks of bounded memory, so the limit is one
+# of time (about 10 minutes for 1e9 rays through a lens on two cores), not of memory.
+MAX_RAYS = 1_000_000_000
 
 
-def cap_directions(count, half_angle_deg, axis, dtype=None, device=None):
+def _ray_count(rays):
+    if isinstance(rays, bool) or not isinstance(rays, int) or not 1 <= rays <= MAX_RAYS:
+        raise ValueError(f"rays: expected an integer from 1 to {MAX_RAYS:,}, got {rays!r}")
+    return rays
+
+
+def cap_directions(count, half_angle_deg, axis, dtype=None, device=None, start=0, stop=None):
     """`count` unit directions spread evenly in solid angle over a cone of `half_angle_deg`
-    about `axis` (a Fibonacci spiral on the spherical cap; 180 degrees: the whole sphere)."""
+    about `axis` (a Fibonacci spiral on the spherical cap; 180 degrees: the whole sphere);
+    the directions `start ... stop - 1` of them only, with `start` and `stop`."""
     axis = _checks.points(axis, "direction")[0].to(dtype or torch.get_default_dtype())
-    i = torch.arange(count, dtype=torch.float64) + 0.5
+    index = torch.arange(start, count if stop is None else stop, dtype=torch.float64)
+    i = index + 0.5
     cos_max = math.cos(math.radians(half_angle_deg))
     cos_t = 1.0 - (1.0 - cos_max) * i / count
     sin_t = torch.sqrt((1.0 - cos_t * cos_t).clamp(min=0))
-    phi = GOLDEN_ANGLE * torch.arange(count, dtype=torch.float64)
+    phi = GOLDEN_ANGLE * index
     local = torch.stack((sin_t * torch.cos(phi), sin_t * torch.sin(phi), cos_t), -1).to(axis.dtype)
     right, up, n = orthonormal_frame(axis)
     frame = torch.stack((right, up, n))  # rows
     return (local @ frame).to(device or axis.device)
 
 
+def _take_all(count, k):
+    """`k` checked (an integer >= 0); all `count` indices when `k` asks for as many or more."""
+    if isinstance(k, bool) or not hasattr(k, "__index__") or int(k) < 0:
+        raise ValueError(f"k: expected a number of drawn rays >= 0, got {k!r}")
+    return torch.arange(count) if int(k) >= count else None
+
+
+def _distinct(picks, count, k):
+    """`picks` made `k` distinct sorted indices below `count`: a point picked twice is replaced
+    by unpicked ones spread evenly over the rest."""
+    picks = torch.unique(picks)
+    short = k - picks.numel()
+    if short:
+        free = torch.ones(count, dtype=torch.bool)
+        free[picks] = False
+        free = free.nonzero().squeeze(1)
+        extra = free[torch.div(torch.arange(short) * free.numel(), short, rounding_mode="floor")]
+        picks = torch.sort(torch.cat((picks, extra))).values
+    return picks
+
+
+def _cap_local(fraction, phi, one_minus_cos):
+    """Directions `[..., 3]` (float64, the cap's own frame, z its axis) at `fraction` of the
+    cap's solid angle from its axis and azimuth `phi`."""
+    cos_t = 1.0 - one_minus_cos * fraction
+    sin_t = torch.sqrt((1.0 - cos_t * cos_t).clamp(min=0))
+    return torch.stack((sin_t * torch.cos(phi), sin_t * torch.sin(phi), cos_t), -1)
+
+
+def spiral_picks(count, half_angle_deg, k, part=0, parts=1):
+    """Indices of `k` of the `count` directions of a Fibonacci spiral over a cap of
+    `half_angle_deg` (`cap_directions`) that form a `k`-point spiral over the same cap: for
+    each point of the `k`-point spiral (`cap_directions(k, ...)`), the nearest of the
+    `count` directions. The picks are thus stratified in solid angle as the `k`-point spiral
+    is (one per band of equal solid angle, the azimuths turning by the golden angle), each
+    within the `count` spiral's spacing of its target. `part` of `parts`: the spiral turned
+    by `part / parts` of a turn and moved by as much of a band, so that sources that emit
+    the same rays (one per wavelength) draw rays side by side, not on top of each other.
+    Sorted and distinct (`k` of them)."""
+    every = _take_all(count, k)
+    if every is not None or k == 0:
+        return every if every is not None else torch.zeros(0, dtype=torch.long)
+    k = int(k)
+    h = 1.0 - math.cos(math.radians(half_angle_deg))
+    a = torch.arange(k, dtype=torch.float64)
+    fraction = (a + (part + 0.5) / parts) / k
+    target = _cap_local(fraction, GOLDEN_ANGLE * a + 2.0 * math.pi * part / parts, h)
+    centre = (fraction * count - 0.5).round().long().clamp(0, count - 1)
+    # Any direction has one of the spiral's points within `reach` (its spacing, with a
+    # margin), found among the indices whose cos(theta) differs by less than
+    # (sin(theta) + reach) reach + reach^2 / 2 from the target's: a window of `half` either side.
+    reach = 1.25 * math.sqrt(2.0 * math.pi * h / count)
+    sin_t = torch.sqrt((1.0 - target[:, 2] ** 2).clamp(min=0))
+    half = torch.ceil(count * ((sin_t + reach) * reach + reach * reach / 2) / h).long().clamp(max=count) + 1
+    picks, lo = [], 0
+    while lo < k:
+        width = int(half[lo])
+        hi = min(k, lo + max(1, (1 << 20) // (2 * width + 1)))  # some 1M candidates at a time
+        width = int(half[lo:hi].max())
+        index = centre[lo:hi, None] + torch.arange(-width, width + 1)[None, :]
+        inside = (index >= 0) & (index < count)
+        index = index.clamp(0, count - 1)
+        index64 = index.to(torch.float64)
+        gap = _cap_local((index64 + 0.5) / count, GOLDEN_ANGLE * index64, h) - target[lo:hi, None, :]
+        far = (gap * gap).sum(-1).masked_fill(~inside, math.inf)
+        picks.append(index.gather(1, far.argmin(1, keepdim=True)).squeeze(1))
+        lo = hi
+    return _distinct(torch.cat(picks), count, k)
+
+
+def lattice_picks(nx, ny, k, part=0, parts=1):
+    """Indices (`row * nx + column`) of `k` of the points of an `nx` x `ny` grid spread over
+    the whole grid: the grid points nearest a Fibonacci lattice of `k` points over the
+    rectangle (point `a` at x = (a + 1/2) / k of the width, y = frac(a (sqrt 5 - 1) / 2 + 1/2)
+    of the height). Columns are stratified (every column holds k / nx picks or one more,
+    where k >= nx; else no two picks share one); rows follow the golden-ratio sequence,
+    which leaves no gap over 1.9 / k of the height (for k >= 1.9 ny every row is reached).
+    `part` of `parts`: the lattice moved by `part / parts` of a column stratum across and of
+    the height up (wrapping), so that sources with the same grid draw rays side by side.
+    Sorted and distinct (`k` of them)."""
+    count = nx * ny
+    every = _take_all(count, k)
+    if every is not None or k == 0:
+        return every if every is not None else torch.zeros(0, dtype=torch.long)
+    k = int(k)
+    a = torch.arange(k, dtype=torch.float64)
+    x = (a + (part + 0.5) / parts) / k
+    y = torch.remainder(a * ((math.sqrt(5.0) - 1.0) / 2.0) + 0.5 + part / parts, 1.0)
+    column = (x * nx).long().clamp(max=nx - 1)
+    row = (y * ny).long().clamp(max=ny - 1)
+    return _distinct(row * nx + column, count, k)
+
+
 class _Source:
+    """Each source emits `emitted()` rays, the power shared equally; `emit(..., start, stop)`
+    gives the rays `start ... stop - 1` of them alone (the same rays as in the whole batch),
+    so that a trace can stream them in chunks."""
+
+    def emitted(self):
+        return self.count
+
+    def extreme_indices(self):
+        """Indices of rays among whose origins is the farthest from the world origin."""
+        return [0]
+
+    def drawn_rays(self, k, part=0, parts=1):
+        """Indices `[min(k, emitted())]` (sorted, distinct) of `k` of the source's rays that
+        cover its sampling evenly, for drawing: a point or cone source's spiral of directions
+        is thinned to a `k`-point spiral over the same cap (`spiral_picks`; `part` of
+        `parts`: a turned spiral, for sources that emit the same rays)."""
+        return spiral_picks(self.emitted(), getattr(self, "half_angle", 180.0), k, part, parts)
+
+    def _range(self, start, stop):
+        n = self.emitted()
+        stop = n if stop is None else stop
+        if not 0 <= start <= stop <= n:
+            raise ValueError(f"start, stop: expected 0 <= start <= stop <= {n}, got {start}, {stop}")
+        return start, stop
+
     def _rays(self, origin, direction, track_wavelength):
         m = direction.shape[0]
         origin = origin.expand(m, 3)
-        power = torch.full((m,), self.power / m, dtype=direction.dtype, device=direction.device)
+        power = torch.full((m,), self.power / self.emitted(), dtype=direction.dtype, device=direction.device)
         wavelength = torch.full((m,), self.wavelength, dtype=direction.dtype, device=direction.device) if track_wavelength else None
         return Rays(origin.contiguous(), direction.contiguous(), wavelength=wavelength, power=power)
 
+    def set_count(self, rays):
+        """Emit `rays` rays from now on (checked as the constructor checks it)."""
+        self.count = _ray_count(rays)
+
     def _common(self, rays, wavelength, power):
-        if isinstance(rays, bool) or not isinstance(rays, int) or rays < 1:
-            raise ValueError(f"rays: expected a positive integer, got {rays!r}")
+        rays = _ray_count(rays)
         if not (isinstance(wavelength, (int, float)) and 100.0 <= wavelength <= 20000.0):
             raise ValueError(f"wavelength: expected a number of nanometres in 100..20000, got {wavelength!r}")
         if not (isinstance(power, (int, float)) and power >= 0):
@@ -50,8 +182,9 @@ class PointSource(_Source):
         self.position = _checks.points(_checks.geometry(position, "position"), "position")[0]
         self._common(rays, wavelength, power)
 
-    def emit(self, dtype=torch.float32, device="cpu", track_wavelength=False):
-        direction = cap_directions(self.count, 180.0, [0.0, 0.0, 1.0], dtype, device)
+    def emit(self, dtype=torch.float32, device="cpu", track_wavelength=False, start=0, stop=None):
+        start, stop = self._range(start, stop)
+        direction = cap_directions(self.count, 180.0, [0.0, 0.0, 1.0], dtype, device, start, stop)
         return self._rays(self.position.to(dtype=dtype, device=device), direction, track_wavelength)
 
 
@@ -66,8 +199,9 @@ class ConeSource(_Source):
         self.half_angle = float(half_angle)
         self._common(rays, wavelength, power)
 
-    def emit(self, dtype=torch.float32, device="cpu", track_wavelength=False):
-        direction = cap_directions(self.count, self.half_angle, self.direction.to(dtype), dtype, device)
+    def emit(self, dtype=torch.float32, device="cpu", track_wavelength=False, start=0, stop=None):
+        start, stop = self._range(start, stop)
+        direction = cap_directions(self.count, self.half_angle, self.direction.to(dtype), dtype, device, start, stop)
         return self._rays(self.position.to(dtype=dtype, device=device), direction, track_wavelength)
 
 
@@ -91,14 +225,44 @@ class CollimatedSource(_Source):
         nx = max(1, round(math.sqrt(self.count * w / h)))
         return nx, max(1, round(self.count / nx))
 
-    def emit(self, dtype=torch.float32, device="cpu", track_wavelength=False):
+    def emitted(self):
         nx, ny = self.grid()
+        return nx * ny
+
+    def extreme_indices(self):
+        nx, ny = self.grid()  # the corners of the grid (the farthest point of a box is a corner)
+        return sorted({0, nx - 1, nx * (ny - 1), nx * ny - 1})
+
+    def drawn_rays(self, k, part=0, parts=1):
+        """Indices of `k` rays spread over the whole grid (`lattice_picks`): every column and
+        row of the beam's cross-section is reached where `k` allows, with no empty patch."""
+        nx, ny = self.grid()
+        return lattice_picks(nx, ny, k, part, parts)
+
+    def frame(self, dtype=torch.float64, device="cpu"):
+        """Unit `(right, up, direction)` of the beam's rectangle: the width runs along `right`,
+        the height along `up`. With `up` given, as `orthonormal_frame` makes it; automatic: the
+        width runs horizontally (perpendicular to world z) and the height as close to +z as
+        the beam allows, e.g. a beam along +x is `size[0]` wide along +y and `size[1]` high
+        along +z; a beam within 8 degrees of the z axis takes +y as `up` (width along +-x)."""
+        n = self.direction.to(dtype=dtype, device=device)
+        if self.up is not None:
+            hint = _checks.points(self.up, "up", like=n)[0]
+        elif abs(float(n[2])) > 0.99:
+            hint = torch.tensor([0.0, 1.0, 0.0], dtype=dtype, device=device)
+        else:
+            hint = torch.tensor([0.0, 0.0, 1.0], dtype=dtype, device=device)
+        return orthonormal_frame(n, hint)
+
+    def emit(self, dtype=torch.float32, device="cpu", track_wavelength=False, start=0, stop=None):
+        nx, ny = self.grid()
+        start, stop = self._range(start, stop)
         center = self.center.to(dtype=dtype, device=device)
-        right, up, n = orthonormal_frame(self.direction.to(dtype=dtype, device=device),
-                                         None if self.up is None else _checks.points(self.up, "up", like=center)[0])
-        u = ((torch.arange(nx, dtype=dtype, device=device) + 0.5) / nx - 0.5) * self.size[0].to(dtype)
-        v = ((torch.arange(ny, dtype=dtype, device=device) + 0.5) / ny - 0.5) * self.size[1].to(dtype)
-        U, V = torch.meshgrid(u, v, indexing="xy")
+        right, up, n = self.frame(dtype, device)
+        # Ray k of the grid is column k % nx, row k // nx (rows of constant v, u fastest).
+        k = torch.arange(start, stop, device=device)
+        U = (((k % nx).to(dtype) + 0.5) / nx - 0.5) * self.size[0].to(dtype)
+        V = (((k // nx).to(dtype) + 0.5) / ny - 0.5) * self.size[1].to(dtype)
         origin = center + U.reshape(-1, 1) * right + V.reshape(-1, 1) * up
         direction = n.expand(origin.shape[0], 3)
         return self._rays(origin, direction, track_wavelength)

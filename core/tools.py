@@ -134,8 +134,32 @@ def image_to_array(image, cmin=0.0, cmax=255.0, color_depth=8):
     return np.rint(scaled).astype(np.uint16 if color_depth == 16 else np.uint8)
 
 
+def current_umask():
+    """The process's file mode creation mask, read without changing it where the system shows it
+    (Linux: /proc/self/status), else by setting and restoring it (`os.umask`)."""
+    try:
+        with open("/proc/self/status", "rb") as stream:
+            for line in stream:
+                if line.startswith(b"Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def default_file_mode():
+    """The mode a new file gets from `open()`: 0o666 less the umask (0o644 under umask 022)."""
+    return 0o666 & ~current_umask()
+
+
 def write_atomic(filename, data):
-    """Write bytes to a temporary file beside `filename`, then rename it into place."""
+    """Write bytes to a temporary file beside `filename`, then rename it into place.
+
+    The file gets the user's normal mode (0o666 less the umask, `default_file_mode`), not the
+    private 0o600 of the temporary file; an error removes the temporary file and leaves an
+    existing `filename` as it was."""
     filename = os.fspath(filename)
     folder = os.path.dirname(os.path.abspath(filename))
     os.makedirs(folder, exist_ok=True)
@@ -143,6 +167,11 @@ def write_atomic(filename, data):
     try:
         with os.fdopen(handle, "wb") as stream:
             stream.write(data)
+            stream.flush()
+            if hasattr(os, "fchmod"):
+                os.fchmod(stream.fileno(), default_file_mode())
+        if not hasattr(os, "fchmod"):
+            os.chmod(temporary, default_file_mode())
         os.replace(temporary, filename)
     except BaseException:
         if os.path.exists(temporary):
@@ -153,7 +182,8 @@ def write_atomic(filename, data):
 def save_image(filename, image, cmin=0.0, cmax=255.0, color_depth=8):
     """Save an image tensor as a PNG file, `cmin..cmax` mapped to the full range of `color_depth` (8 or 16) bits.
 
-    The file is written to a temporary name and renamed. Returns True.
+    The file is written to a temporary name and renamed (`write_atomic`: an existing file is
+    replaced only by a complete one; the mode follows the umask). Returns True.
     """
     if not str(filename).lower().endswith(".png"):
         raise ValueError(f"filename: expected a .png file name, got {filename!r}")

@@ -120,7 +120,10 @@ class Bounce:
 class Tracer:
     """State of one trace (see `trace`)."""
 
-    def __init__(self, scene, rays, keep_paths, escape_length, fresnel, absorption, seed, unit):
+    def __init__(self, scene, count, wavelengths, keep, escape_length, dtype, device):
+        """`count` rays in all, traced in chunks (`begin` each); `wavelengths`: the distinct
+        wavelengths of the rays (sorted, `[W]`), "per ray" where they vary continuously, or
+        None where the rays carry none; `keep`: sorted ids of the rays whose paths are kept."""
         self.scene = scene
         self.elements = list(scene.elements)
         if scene.detector is not None:
@@ -132,38 +135,25 @@ class Tracer:
         self.media = Media(materials.Constant(scene.ambient_index))
         for element in self.elements:
             element.register(self.media)
-        dtype, device = rays.dtype, rays.device
         self.dtype, self.device = dtype, device
-        self.fresnel, self.absorption = fresnel, absorption
-        self.generator = torch.Generator(device=device).manual_seed(int(seed)) if fresnel else None
-        m0 = len(rays)
-        if self.media.dispersive and rays.wavelength is None:
+        self.fresnel, self.absorption = scene.fresnel, scene.absorption
+        self.generator = torch.Generator(device=device).manual_seed(int(scene.seed)) if scene.fresnel else None
+        if self.media.dispersive and wavelengths is None:
             names = [m.name for m in self.media.items if m.dispersive]
             raise ValueError(f"rays: the scene has a dispersive glass ({', '.join(names)}) but the rays carry no wavelength; "
                              "give Rays(..., wavelength=[m] nm) or use constant indices")
-        # Per medium and emitted ray, its index (and absorption per scene unit): computed once.
-        # Sources emit blocks of one wavelength: indices (and detector images) are kept per
-        # distinct wavelength of consecutive runs, not per ray.
-        self.wavelength_of = self.wavelengths = None
-        if rays.wavelength is not None:
-            w, self.wavelength_of = torch.unique_consecutive(rays.wavelength.detach(), return_inverse=True)
-            if w.numel() > m0 // 2:
-                w, self.wavelength_of = rays.wavelength, torch.arange(m0, device=device)
-            else:  # runs of the same wavelength apart from each other are one wavelength
-                w, merged = torch.unique(w, return_inverse=True)
-                self.wavelength_of = merged.index_select(0, self.wavelength_of)
-            self.wavelengths = w
-        if self.media.dispersive:
-            self.n_table = torch.stack([_index(mat, self.wavelengths) for mat in self.media.items])  # [media, wavelengths]
-        else:
+        if scene.absorption and wavelengths is None:
+            raise ValueError("rays: absorption in glass needs the rays' wavelengths; give Rays(..., wavelength=...)")
+        # Indices per medium and distinct wavelength, computed once (sources emit blocks of
+        # one wavelength); per medium and ray, chunk by chunk, where wavelengths vary continuously.
+        self.per_ray = isinstance(wavelengths, str)
+        self.wavelengths = None if self.per_ray else wavelengths
+        self.n_table = None
+        if not self.media.dispersive:
             self.n_table = torch.tensor([float(mat.index()) for mat in self.media.items], dtype=dtype, device=device)
-        self.alpha_table = None
-        if absorption:
-            per_unit = 1.0 / UNITS_PER_MM[unit]  # mm per scene unit
-            if rays.wavelength is None:
-                raise ValueError("rays: absorption in glass needs the rays' wavelengths; give Rays(..., wavelength=...)")
-            self.alpha_table = torch.stack([torch.as_tensor(mat.absorption(rays.wavelength), dtype=dtype, device=device)
-                                            .expand(m0) * per_unit for mat in self.media.items])
+        elif not self.per_ray:
+            self.n_table = torch.stack([_index(mat, wavelengths) for mat in self.media.items])  # [media, wavelengths]
+        self.per_unit = 1.0 / UNITS_PER_MM[scene.unit]  # mm per scene unit
         self.totals = {k: torch.zeros((), dtype=dtype, device=device) for k in ACCOUNTS}
         self.counts = {k: 0 for k in ("detected", "absorbed", "escaped", "lost", "tir", "fresnel_reflected")}
         self.residual = torch.zeros((), dtype=dtype, device=device)
@@ -173,15 +163,13 @@ class Tracer:
         if scene.detector is not None:
             width, height = scene.detector.resolution
             self.image = torch.zeros(groups, height, width, dtype=dtype, device=device)
-        self.keeps = None
-        self.keeps_paths = bool(keep_paths)
-        if keep_paths:
-            self.keeps = torch.zeros(m0, dtype=torch.bool, device=device)
-            self.keeps[torch.arange(min(keep_paths, m0), device=device) * m0 // min(keep_paths, m0)] = True
+        self.keep = keep
         self.segments = []
         self.escape_length = escape_length
-        self.ids = self.medium = None  # per chunk (see `run`)
-        self.wavelength = rays.wavelength  # per emitted ray (indexed by `ids`), or None
+        # Per chunk (see `begin`): ids (rows of the chunk), the first ray's id, media, and
+        # per ray the column of its wavelength in the index table, its wavelength, absorption.
+        self.ids = self.medium = self.keeps = self.wavelength_of = self.wavelength = self.alpha_table = None
+        self.first, self.keeps_paths = 0, False
         # Each element's bounding box (widened), or None where it has none (an infinite plane).
         self.boxes = []
         for element in self.elements:
@@ -245,7 +233,8 @@ class Tracer:
         kept = self.keeps.index_select(0, ids)
         if bool(kept.any()):
             wavelength = None if self.wavelength is None else self.wavelength.index_select(0, ids)[kept]
-            self.segments.append((start[kept], end[kept], self.power.index_select(0, rows)[kept], ids[kept], wavelength))
+            self.segments.append((start[kept], end[kept], self.power.index_select(0, rows)[kept], ids[kept] + self.first,
+                                  wavelength))
 
     # ---------------------------------------------------------------- the loop
     def nearest(self, rays, leaving_element, leaving, skipped):
@@ -283,12 +272,36 @@ class Tracer:
             hits.append((rows, hit))
         return which, hits
 
-    def run(self, rays, max_bounces, first=0):
-        """Trace `rays`, the emitted rays `first ...` (their ids), to the end."""
-        m0 = len(rays)
+    def begin(self, rays, first):
+        """The per-ray state of a chunk: `rays`, the rays `first ... first + len(rays) - 1`."""
+        m, device = len(rays), self.device
+        self.first = first
+        self.ids = torch.arange(m, device=device)
+        self.medium = torch.zeros(m, dtype=torch.long, device=device)
+        self.wavelength = rays.wavelength
+        if rays.wavelength is not None:
+            if self.per_ray:
+                self.wavelength_of = self.ids
+                if self.media.dispersive:
+                    self.n_table = torch.stack([_index(mat, rays.wavelength) for mat in self.media.items])  # [media, m]
+            else:
+                self.wavelength_of = torch.searchsorted(self.wavelengths, rays.wavelength.detach()).clamp_(
+                    max=self.wavelengths.numel() - 1)
+        if self.absorption:
+            self.alpha_table = torch.stack([torch.as_tensor(mat.absorption(rays.wavelength), dtype=self.dtype, device=device)
+                                            .expand(m) * self.per_unit for mat in self.media.items])
+        self.keeps = None
+        if self.keep is not None:
+            lo, hi = (int(v) for v in torch.searchsorted(self.keep, torch.tensor([first, first + m], device=device)))
+            if hi > lo:
+                self.keeps = torch.zeros(m, dtype=torch.bool, device=device)
+                self.keeps[self.keep[lo:hi] - first] = True
+        self.keeps_paths = self.keeps is not None
+
+    def run(self, rays, max_bounces):
+        """Trace the chunk `rays` (after `begin`) to the end; returns the bounces it took."""
         self.power, self.opl = rays.power, rays.opl
-        self.ids = torch.arange(first, first + m0, device=self.device)
-        self.medium = torch.zeros(m0, dtype=torch.long, device=self.device)
+        m0 = len(rays)
         leaving_element = torch.full((m0,), -1, dtype=torch.long, device=self.device)
         leaving = torch.full((m0,), -1, dtype=torch.long, device=self.device)
         skipped = None
@@ -399,7 +412,8 @@ def _index(material, wavelength):
     return torch.as_tensor(n, dtype=wavelength.dtype, device=wavelength.device).expand_as(wavelength)
 
 
-def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", escape_length=None, chunk=CHUNK):
+def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", escape_length=None, chunk=CHUNK, memory=None,
+          progress=None, threads="auto"):
     """Follow the rays of `scene` (or the given `rays`) until they are absorbed, detected,
     leave the scene, or exceed `scene.max_bounces`.
 
@@ -410,33 +424,72 @@ def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", esc
     absorbers, stops, lens edges and the detector stop rays; the detector accumulates
     power into an image by bilinear splatting. Differentiable end to end.
     `keep_paths`: how many of the emitted rays (evenly spaced) keep their segments for
-    drawing; 0 keeps none and costs nothing. `chunk`: how many rays are traced at a time
-    (the images and statistics of the chunks are summed; the result does not depend on it,
-    except for the Fresnel roulette's draws). Returns a `TraceResult` (image `[H, W]` or
+    drawing, or the sorted ids of those rays; 0 keeps none and costs nothing.
+
+    The rays are traced `chunk` at a time (a scene's rays are emitted chunk by chunk too):
+    images and statistics of the chunks are summed, and the result does not depend on the
+    chunk size (but for the rounding of sums, and the Fresnel roulette's draws). `memory`:
+    a budget in bytes for a trace without gradients (the chunk is made small enough to
+    stay within it; with gradients the graph of every chunk is kept until backward).
+    `progress(done, total)`: called after each chunk. `threads`: "auto" (the default)
+    times chunks with torch's threads and with one, and goes on with the faster: on a
+    machine whose cores are busy with other work torch's threads wait on each other, one
+    thread does not; an int: that many threads for this trace; None: torch's setting.
+    The thread setting is restored afterwards. Returns a `TraceResult` (image `[H, W]` or
     None, paths or None, stats).
     """
     clock = time.perf_counter()
+    chunk = chunk_size(chunk, memory, dtype if rays is None else rays.dtype)
     if rays is None:
-        rays = scene.emit(dtype, device)
-    dtype, device = rays.dtype, rays.device
+        if not scene.sources:
+            raise ValueError("sources: the scene has no light source")
+        m0 = scene.ray_count()
+        wavelengths = None
+        if scene.dispersive or scene.absorption:  # (the rays carry their wavelength only then)
+            wavelengths = torch.tensor(sorted({float(s.wavelength) for s in scene.sources}), dtype=dtype, device=device)
+        if escape_length is None:
+            escape_length = 2.0 * max(float(scene.extreme_origins(dtype, device).abs().max()), 1.0)
+
+        def part(first, stop):
+            return scene.emit(dtype, device, first, stop)
+    else:
+        dtype, device = rays.dtype, rays.device
+        m0 = len(rays)
+        wavelengths = _distinct(rays.wavelength)
+        if escape_length is None:
+            escape_length = 2.0 * float(max(rays.origin.abs().max(), 1.0)) if m0 else 1.0
+
+        def part(first, stop):
+            out = rays if (first, stop) == (0, m0) else Rays(*(None if v is None else v[first:stop] for v in
+                                                               (rays.origin, rays.direction, rays.wavelength, rays.power, rays.opl)))
+            if out.power is None:
+                out = Rays(out.origin, out.direction, out.wavelength,
+                           torch.full((len(out),), 1.0 / m0, dtype=dtype, device=device), out.opl)
+            return out
     scene = scene.to(dtype, device)
-    m0 = len(rays)
-    if rays.power is None:
-        rays = Rays(rays.origin, rays.direction, rays.wavelength, torch.full((m0,), 1.0 / m0, dtype=dtype, device=device), rays.opl)
-    emitted = rays.power.sum()
-    if escape_length is None:
-        escape_length = 2.0 * float(max(rays.origin.abs().max(), 1.0)) if m0 else 1.0
-    tracer = Tracer(scene, rays, keep_paths, escape_length, scene.fresnel, scene.absorption, scene.seed, scene.unit)
-    chunk = int(chunk)
-    if chunk < 1:
-        raise ValueError(f"chunk: expected a number of rays >= 1, got {chunk}")
+    keep = _kept_rays(keep_paths, m0, device)
+    tracer = Tracer(scene, m0, wavelengths, keep, escape_length, dtype, device)
+    emitted = torch.zeros((), dtype=dtype, device=device)
     bounces = 0
-    for first in range(0, m0, chunk):
-        part = rays if m0 <= chunk else Rays(*(None if v is None else v[first:first + chunk] for v in
-                                                (rays.origin, rays.direction, rays.wavelength, rays.power, rays.opl)))
-        bounces = max(bounces, tracer.run(part, scene.max_bounces, first))
+    chunks = -(-m0 // chunk)
+    pool = _Threads(threads, chunks, min(chunk, m0), dtype)
+    try:
+        for k in range(chunks):
+            first = k * chunk
+            stop = min(first + chunk, m0)
+            start = time.perf_counter()
+            pool.before(k)
+            rays_k = part(first, stop)
+            emitted = emitted + rays_k.power.sum()
+            tracer.begin(rays_k, first)
+            bounces = max(bounces, tracer.run(rays_k, scene.max_bounces))
+            pool.after(k, time.perf_counter() - start, stop - first)
+            if progress is not None:
+                progress(stop, m0)
+    finally:
+        pool.close()
     paths = None
-    if keep_paths:
+    if isinstance(keep_paths, torch.Tensor) or keep_paths:
         s = tracer.segments
         if s:
             paths = Paths(*(torch.cat([x[i] for x in s]) for i in range(4)),
@@ -447,6 +500,8 @@ def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", esc
     totals = {k: float(v.detach()) for k, v in tracer.totals.items()}
     stats = {
         "rays": m0,
+        "chunk": chunk,
+        "threads": pool.chosen,
         "bounces": bounces,
         "emitted_power": float(emitted.detach()),
         **{f"{k}_power": v for k, v in totals.items()},
@@ -462,3 +517,101 @@ def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", esc
         image = image.sum(0)
         stats["image_power"] = float(image.sum().detach())
     return TraceResult(image, paths, stats, spectral)
+
+
+# Bytes of working memory per ray of a chunk (float32, float64), without gradients or kept
+# paths: measured on the built-in scenes (benchmarks/bench_memory.py) and rounded up.
+BYTES_PER_RAY = {4: 900, 8: 1400}
+MIN_CHUNK = 1024
+
+
+def chunk_size(chunk, memory, dtype):
+    """The chunk for a trace: `chunk` rays, fewer where the `memory` budget (bytes) needs it."""
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        raise ValueError(f"chunk: expected an integer >= 1 (rays traced at a time), got {chunk!r}")
+    if memory is None:
+        return chunk
+    if isinstance(memory, bool) or not isinstance(memory, (int, float)) or not memory > 0:
+        raise ValueError(f"memory: expected a number of bytes > 0, got {memory!r}")
+    per_ray = BYTES_PER_RAY[torch.finfo(dtype).bits // 8]
+    fits = int(memory // per_ray)
+    if fits < MIN_CHUNK:
+        raise ValueError(f"memory: a budget of {memory:,.0f} bytes holds fewer than {MIN_CHUNK:,} rays "
+                         f"({per_ray} bytes each in {str(dtype).replace('torch.', '')}); give at least "
+                         f"{MIN_CHUNK * per_ray:,} bytes")
+    return min(chunk, fits)
+
+
+def _distinct(wavelength):
+    """The distinct wavelengths of given rays (sorted), "per ray" where most rays have their
+    own, or None."""
+    if wavelength is None:
+        return None
+    w = torch.unique_consecutive(wavelength.detach())
+    if w.numel() > wavelength.shape[0] // 2:
+        return "per ray"
+    return torch.unique(w)
+
+
+def _kept_rays(keep_paths, count, device):
+    """Sorted ids of the rays that keep their paths: `keep_paths` evenly spaced ones (an
+    int), or the given ids; None for none."""
+    if isinstance(keep_paths, torch.Tensor):
+        ids = torch.unique(keep_paths.to(device=device, dtype=torch.long).reshape(-1))
+        if ids.numel() and (int(ids[0]) < 0 or int(ids[-1]) >= count):
+            raise ValueError(f"keep_paths: expected ray ids in 0..{count - 1}, got {int(ids[0])}..{int(ids[-1])}")
+        return ids if ids.numel() else None
+    keep_paths = int(keep_paths or 0)
+    if keep_paths < 0:
+        raise ValueError(f"keep_paths: expected a number of rays >= 0, got {keep_paths}")
+    k = min(keep_paths, count)
+    if k == 0:
+        return None
+    return torch.arange(k, device=device) * count // k
+
+
+class _Threads:
+    """The thread count of a trace's chunks. "auto": before the first chunk, and again every
+    `AGAIN` chunks, a few elementwise operations on a chunk-sized column are timed with
+    torch's threads (n) and with one, twice each, and the chunks go on with the faster (one
+    only where it is clearly faster: the cores are busy with other work, and torch's threads
+    wait on each other). A few milliseconds each time. Only where a chunk's operations are
+    long enough to be split among threads (`PARALLEL` rays or more) and n > 1."""
+
+    AGAIN = 16
+    PARALLEL = 65536  # torch splits elementwise work among threads from 32,768 elements on
+
+    def __init__(self, threads, chunks, chunk=PARALLEL, dtype=torch.float32, probe=None):
+        self.n = torch.get_num_threads()
+        if threads not in ("auto", None) and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+            raise ValueError(f"threads: expected 'auto', None or an integer >= 1, got {threads!r}")
+        self.auto = threads == "auto" and self.n > 1 and chunk >= self.PARALLEL
+        self.fixed = threads if isinstance(threads, int) else None
+        self.chosen = self.fixed or self.n
+        self.column = torch.ones(chunk, dtype=dtype) if self.auto and probe is None else None
+        self.probe = probe or self._time
+        if self.fixed:
+            torch.set_num_threads(self.fixed)
+
+    def _time(self, threads):
+        torch.set_num_threads(threads)
+        x = self.column
+        start = time.perf_counter()
+        for _ in range(8):
+            torch.mul(x, 1.0, out=x)
+        return time.perf_counter() - start
+
+    def before(self, k):
+        if not self.auto or k % self.AGAIN:
+            return
+        t_n = min(self.probe(self.n), self.probe(self.n))
+        t_1 = min(self.probe(1), self.probe(1))
+        self.chosen = 1 if t_1 < 0.9 * t_n else self.n
+        torch.set_num_threads(self.chosen)
+
+    def after(self, k, seconds, rays):
+        pass
+
+    def close(self):
+        if torch.get_num_threads() != self.n:
+            torch.set_num_threads(self.n)

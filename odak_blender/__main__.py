@@ -23,28 +23,33 @@ def _bench(args):
 
 
 def _resolution(text):
+    """WIDTHxHEIGHT, both integers >= 1 (argparse names the option in front of the message)."""
     try:
         width, height = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 640x480, got {text!r}") from None
     if width < 1 or height < 1:
-        raise argparse.ArgumentTypeError(f"expected positive sizes, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT with both sizes >= 1, got {text!r}")
     return width, height
 
 
-def _positive(text):
+def _integer(text, low):
+    """An integer >= `low` from the command line (argparse names the option in front of the message)."""
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+        value = None
+    if value is None or value < low:
+        raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {text!r}")
     return value
+
+
+def _positive(text):
+    return _integer(text, 1)
 
 
 def _non_negative(text):
-    value = _positive(text) if text != "0" else 0
-    return value
+    return _integer(text, 0)
 
 
 def _trace_or_render(args):
@@ -54,8 +59,9 @@ def _trace_or_render(args):
     try:
         pipeline.run(args.scene, out=args.out, samples=getattr(args, "samples", None),
                      resolution=getattr(args, "resolution", None), draw_rays=getattr(args, "draw_rays", None),
-                     render=args.command == "render", rays=args.rays)
-    except (SceneFileError, ValueError) as error:
+                     render=args.command == "render", rays=args.rays, exit_on_interrupt=True, memory=args.memory,
+                     threads=args.threads)
+    except (SceneFileError, ValueError) as error:  # pipeline.OutputError is a ValueError
         print(f"error: {error}", file=sys.stderr)
         return 1
     return 0
@@ -73,6 +79,31 @@ def _scenes(args):
     return 0
 
 
+def _threads(text):
+    if text in ("auto", "torch"):
+        return None if text == "torch" else text
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected 'auto', 'torch' or an integer >= 1, got {text!r}")
+    return value
+
+
+def _bytes(text):
+    units = {"": 1, "b": 1, "kb": 1e3, "mb": 1e6, "gb": 1e9, "kib": 2 ** 10, "mib": 2 ** 20, "gib": 2 ** 30}
+    number = text.strip().lower().rstrip("kmgib")
+    unit = text.strip().lower()[len(number):]
+    try:
+        value = float(number) * units[unit]
+    except (ValueError, KeyError):
+        raise argparse.ArgumentTypeError(f"expected a size such as 2GB, 500MB or 2e9 (bytes), got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a size > 0, got {text!r}")
+    return value
+
+
 def parser():
     top = argparse.ArgumentParser(prog="python -m odak_blender", description="odak-blender: differentiable raytracing in PyTorch with Blender as its eye")
     commands = top.add_subparsers(dest="command", metavar="COMMAND")
@@ -85,12 +116,23 @@ def parser():
         command.add_argument("scene", nargs="?", default=None,
                              help="a scene file (TOML, see SCENES.md) or a built-in scene's name (default: the built-in 'default')")
         command.add_argument("--out", default="out", help="output folder (default: out)")
-        command.add_argument("--rays", type=_positive, default=None, help="rays per source, overriding the scene file")
+        command.add_argument("--rays", type=_positive, default=None,
+                             help="rays per source (an integer >= 1), overriding the scene file")
+        command.add_argument("--threads", type=_threads, default="auto",
+                             help="torch threads for the trace: 'auto' (default: torch's, or one where the cores are "
+                                  "busy and one is faster, timed as the trace goes), 'torch' (torch's setting as it is), "
+                                  "or an integer >= 1")
+        command.add_argument("--memory", type=_bytes, default=2e9,
+                             help="working memory of the trace, such as 2GB or 500MB (default 2GB): any number of rays "
+                                  "is streamed through the tracer in chunks that fit")
         if name == "render":
-            command.add_argument("--samples", type=_positive, default=None, help="Cycles samples per pixel (default: the scene's, else 32)")
-            command.add_argument("--resolution", type=_resolution, default=None, help="render size WIDTHxHEIGHT (default: the camera's)")
+            command.add_argument("--samples", type=_positive, default=None,
+                                 help="Cycles samples per pixel, an integer >= 1 (default: the scene's, else 32)")
+            command.add_argument("--resolution", type=_resolution, default=None,
+                                 help="render size, both integers >= 1, such as 640x480 (default: the camera's)")
             command.add_argument("--draw-rays", type=_non_negative, default=None, dest="draw_rays",
-                                 help="how many emitted rays to draw with their paths (default: the scene's, else 200; 0: none)")
+                                 help="how many emitted rays to draw with their paths, an integer >= 0 "
+                                      "(default: the scene's, else 200; 0: none)")
         command.set_defaults(run=_trace_or_render)
     scenes = commands.add_parser("scenes", help="list the built-in scenes", description="List the built-in scenes.")
     scenes.set_defaults(run=_scenes)
@@ -106,12 +148,22 @@ def parser():
     return top
 
 
+INTERRUPTED = 130  # 128 + SIGINT, what a shell reports for a command stopped by Ctrl-C
+
+
 def main(argv=None):
+    """Run a command; its exit status: 0 done, 1 an error in the input or the outputs (`error: ...`
+    on stderr, found before any work), 2 a bad command line, 130 stopped by Ctrl-C (the earlier
+    outputs left as they were; during a render `pipeline.run` ends the process itself)."""
     args = parser().parse_args(argv)
     if args.command is None:
         parser().print_help()
         return 2
-    return args.run(args)
+    try:
+        return args.run(args)
+    except KeyboardInterrupt:
+        sys.stderr.write("\ninterrupted: stopped; the earlier outputs are as they were\n")
+        return INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -187,8 +187,23 @@ def zip_name(manifest):
     return f"{manifest['id']}-{manifest['version']}.zip"
 
 
+def _umask():
+    """The umask, read without changing it where Linux shows it, else set and restored."""
+    try:
+        with open("/proc/self/status", "rb") as stream:
+            for line in stream:
+                if line.startswith(b"Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def _write_zip(path, entries):
-    """Write the zip to a temporary file beside `path`, then rename it over `path`."""
+    """Write the zip to a temporary file beside `path`, then rename it over `path`; the zip gets
+    the mode a new file gets under the umask (0o644 under 022), not mkstemp's private 0o600."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp.zip")
@@ -200,6 +215,7 @@ def _write_zip(path, entries):
                 info.compress_type = zipfile.ZIP_DEFLATED
                 info.external_attr = 0o644 << 16
                 archive.writestr(info, data)
+        os.chmod(temporary, 0o666 & ~_umask())
         os.replace(temporary, path)
     finally:
         if os.path.exists(temporary):

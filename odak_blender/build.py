@@ -1,8 +1,11 @@
 """A traced core scene, built in Blender: elements, detector with its image, rays, camera, lights."""
 
 from . import blender
+from .blender import _color
 
 _last = {}
+DEFAULT_BACKGROUND = (0.3, 0.32, 0.36)  # the studio world's horizon colour (linear RGB)
+DEFAULT_CLAMP = 4.0  # indirect samples clamped here: no white speckles of rare caustic paths
 
 
 def build_scene(scene, result=None, resolution=None, ray_radius=None, detail=None):
@@ -14,15 +17,26 @@ def build_scene(scene, result=None, resolution=None, ray_radius=None, detail=Non
     resolution: `(W, H)` overriding the camera's. Returns counts of what was made
     ('elements': elements, 'objects': their Blender objects). The Blender scene holds
     exactly what the scene describes: no default cube, light or camera.
+
+    From the scene's `render` settings: the world ('studio' by default, a procedural
+    environment around `background` with its floor away from `world_up`, or 'uniform'),
+    Cycles' denoiser (`denoise`, on by default) and indirect clamp (`clamp`, 4 by default),
+    the detector's picture (`detector_image`: 'color' by wavelength, or 'intensity').
     """
     settings = scene.render
-    blender.empty_scene(background=settings.get("background", (0.05, 0.05, 0.05)), samples=settings.get("samples", 32))
+    background = settings.get("background", DEFAULT_BACKGROUND)
+    made = blender.empty_scene(background=background, samples=settings.get("samples", 32))
+    blender.set_background(background, scene=made, style=settings.get("world", "studio"), up=settings.get("world_up", (0.0, 0.0, 1.0)))
+    blender.configure_cycles(made, samples=settings.get("samples", 32), seed=settings.get("seed", 0),
+                             denoise=settings.get("denoise", True), clamp=settings.get("clamp", DEFAULT_CLAMP))
     counts = {"elements": 0, "objects": 0, "lights": 0, "ray segments": 0}
     for element in scene.elements:
         counts["objects"] += len(blender.add_element(element, detail=detail))
         counts["elements"] += 1
     if scene.detector is not None:
-        image = None if result is None or result.image is None else result.image
+        image = None
+        if result is not None and result.image is not None:  # as detector.png shows it: by wavelength or grey
+            image = _color.detector_picture(result, scene.sources, settings.get("detector_image", "color"))[0]
         blender.add_detector(scene.detector, image, name="detector")
         counts["detector"] = 1
     if result is not None and result.paths is not None and len(result.paths):

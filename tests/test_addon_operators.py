@@ -145,7 +145,7 @@ def test_trace_matches_the_core_on_the_same_scene(addon, scene, rotation, medium
     scene.odak.draw_rays = 300
     detector, reference = _optics_scene(rotation=rotation, medium=medium)
     with torch.no_grad():
-        expected = trace(reference, keep_paths=300)
+        expected = trace(reference, keep_paths=reference.drawn_rays(300))  # the rays the add-on draws
     drawn = int(expected.paths.ray.unique().numel())
     assert drawn == 300
     assert bpy.ops.odak.trace() == {"FINISHED"}

@@ -111,7 +111,33 @@ def test_bad_command_line_values_are_refused():
     done = cli("render", "--resolution", "96by72")
     assert done.returncode == 2 and "WIDTHxHEIGHT" in done.stderr
     done = cli("trace", "--rays", "0")
-    assert done.returncode == 2 and "positive integer" in done.stderr
+    assert done.returncode == 2 and "argument --rays: expected an integer >= 1, got '0'" in done.stderr
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["trace", "--rays", "0"], "argument --rays: expected an integer >= 1, got '0'"),
+    (["trace", "--rays", "-1"], "argument --rays: expected an integer >= 1, got '-1'"),
+    (["trace", "--rays", "many"], "argument --rays: expected an integer >= 1, got 'many'"),
+    (["render", "--samples", "0"], "argument --samples: expected an integer >= 1, got '0'"),
+    (["render", "--draw-rays", "-1"], "argument --draw-rays: expected an integer >= 0, got '-1'"),
+    (["render", "--draw-rays", "2.5"], "argument --draw-rays: expected an integer >= 0, got '2.5'"),
+    (["render", "--resolution", "96by72"], "argument --resolution: expected WIDTHxHEIGHT such as 640x480, got '96by72'"),
+    (["render", "--resolution", "0x72"], "argument --resolution: expected WIDTHxHEIGHT with both sizes >= 1, got '0x72'"),
+])
+def test_command_line_messages_give_the_option_the_bound_and_the_value(argv, message, capsys):
+    from odak_blender.__main__ import parser
+
+    with pytest.raises(SystemExit) as stop:
+        parser().parse_args(argv)
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_command_line_bounds_accept_their_edge_values():
+    from odak_blender.__main__ import parser
+
+    args = parser().parse_args(["render", "--rays", "1", "--samples", "1", "--draw-rays", "0", "--resolution", "1x1"])
+    assert (args.rays, args.samples, args.draw_rays, args.resolution) == (1, 1, 0, (1, 1))
 
 
 def test_achromat_prints_its_first_order_properties_and_renders(tmp_path):

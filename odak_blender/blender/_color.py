@@ -1,4 +1,4 @@
-"""Colours for rays: wavelength to RGB, power to brightness. NumPy only, no bpy.
+"""Colours for rays and detector images: wavelength to RGB, power to brightness. NumPy only, no bpy.
 
 All colours here are *linear* RGB (Rec.709 / sRGB primaries, D65), which is what
 Blender's colour attributes and shader inputs hold; Blender's view transform turns them
@@ -86,3 +86,56 @@ def power_to_rgb(power, color=(1.0, 1.0, 1.0)):
     top = p.max() if p.size else 0.0
     scale = p / top if top > 0 else np.zeros_like(p)
     return scale[..., None] * np.asarray(color, dtype=np.float64)[:3]
+
+
+DETECTOR_MODES = ("color", "intensity")
+
+
+def detector_rgb(images, wavelengths=None):
+    """Linear RGB `[H, W, 3]` of detector images `[G, H, W]` (or one `[H, W]`) of power per
+    pixel, image `g` of light of `wavelengths[g]` nm: each adds its power times its
+    wavelength's colour (`wavelength_to_rgb`, largest channel 1 from 420 to 700 nm, dimmer
+    toward 380 and 780 nm), so a channel of a pixel holds watts. A wavelength outside
+    380-780 nm, which has no colour, counts as white. wavelengths None: grey (the power in
+    every channel)."""
+    images = np.asarray(images, dtype=np.float64)
+    if images.ndim == 2:
+        images = images[None]
+    if wavelengths is None:
+        return np.repeat(images.sum(0)[..., None], 3, axis=-1)
+    colors = wavelength_to_rgb(np.asarray(wavelengths, dtype=np.float64).reshape(-1))
+    colors[colors.max(axis=-1) == 0] = 1.0
+    if colors.shape[0] != images.shape[0]:
+        raise ValueError(f"wavelengths: expected one per image ({images.shape[0]}), got {colors.shape[0]}")
+    return np.einsum("ghw,gc->hwc", images, colors)
+
+
+def detector_picture(result, sources=(), mode="color"):
+    """What `detector.png` shows of a trace's detector: `(pixels, scale, described)`.
+
+    result: a `core.tracer.TraceResult` with an image; sources: the scene's sources (their
+    wavelengths colour a trace that kept one image). mode 'color': each wavelength's power
+    in its colour (`detector_rgb`) from the trace's per-wavelength images (`spectral`), or
+    from its one image where all the sources share a wavelength; grey where the trace kept
+    one image of several wavelengths (described['mode'] then says 'intensity'). 'intensity':
+    the power alone, grey. pixels: `[H, W, 3]` linear RGB ('color') or `[H, W]`, divided by
+    `scale`, the power per pixel (W/px) that shows at full brightness: the largest channel of
+    any pixel (a pixel's power for grey), so the brightest pixel's brightest channel is 1.
+    described: `{'mode', 'scale_w_per_px', 'wavelengths_nm'}` (the wavelengths given colours).
+    """
+    if mode not in DETECTOR_MODES:
+        raise ValueError(f"mode: expected one of {', '.join(DETECTOR_MODES)}, got {mode!r}")
+    image = np.asarray(result.image.detach().double().cpu(), dtype=np.float64)
+    wavelengths, pixels = [], image
+    if mode == "color":
+        if result.spectral is not None:
+            wavelengths = sorted(float(w) for w in result.spectral)
+            stack = np.stack([np.asarray(result.spectral[w].detach().double().cpu()) for w in sorted(result.spectral)])
+            pixels = detector_rgb(stack, wavelengths)
+        elif len({float(s.wavelength) for s in sources}) == 1:
+            wavelengths = [float(sources[0].wavelength)]
+            pixels = detector_rgb(image, wavelengths)
+    scale = float(pixels.max()) if pixels.size else 0.0
+    shown = pixels / scale if scale > 0 else np.zeros_like(pixels)
+    return shown, scale, {"mode": "color" if wavelengths else "intensity", "scale_w_per_px": scale,
+                          "wavelengths_nm": [float(f"{w:.6g}") for w in wavelengths]}

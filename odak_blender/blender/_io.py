@@ -2,7 +2,8 @@
 
 Each writer produces a temporary file in the destination's own folder (same file
 system) and renames it over the destination with `os.replace` only once it is complete,
-so a failed or interrupted run leaves an existing good file untouched.
+so a failed or interrupted run leaves an existing good file untouched. The file gets the
+user's normal mode (0o666 less the umask), as Blender's own writer gives it.
 """
 import contextlib
 import os
@@ -10,6 +11,8 @@ import tempfile
 
 import bpy
 import numpy as np
+
+from core.tools import default_file_mode
 
 from ._common import scene_of
 
@@ -20,7 +23,8 @@ IMAGE_FORMATS = {".png": "PNG", ".exr": "OPEN_EXR", ".jpg": "JPEG", ".jpeg": "JP
 @contextlib.contextmanager
 def atomic_path(path, create=False):
     """Yield a temporary path beside `path`; on success rename it to `path`, on any
-    error remove it (and any Blender backup `.blend1` of it) and re-raise.
+    error remove it (and any Blender backup `.blend1` of it) and re-raise. The file is given
+    the mode a new file gets under the umask (`core.tools.default_file_mode`) before the rename.
 
     create: leave an empty temporary file in place (else the path does not exist yet).
     """
@@ -36,6 +40,7 @@ def atomic_path(path, create=False):
         yield temporary
         if not os.path.isfile(temporary) or os.path.getsize(temporary) == 0:
             raise RuntimeError(f"{path}: the writer produced no file")
+        os.chmod(temporary, default_file_mode())
         os.replace(temporary, path)
     finally:
         for leftover in (temporary, temporary + "1"):
@@ -43,16 +48,27 @@ def atomic_path(path, create=False):
                 os.unlink(leftover)
 
 
-def configure_cycles(scene=None, samples=16, seed=0, resolution=None, denoise=False, threads=None):
+def configure_cycles(scene=None, samples=16, seed=0, resolution=None, denoise=False, threads=None, clamp=None):
     """Cycles on the CPU with `samples` per pixel, noise `seed`, `resolution` (W, H) at
-    100 %, the denoiser off unless asked. threads: a fixed count (None: all cores)."""
+    100 %, the denoiser off unless asked. threads: a fixed count (None: all cores).
+    denoise: True: OpenImageDenoise (shipped with Blender, runs on the CPU) after the last
+    sample, guided by albedo and normal passes; False: off; None: as the scene has it.
+    clamp: the brightest an indirect sample may be (Cycles' `sample_clamp_indirect`, which
+    removes the white speckles of rare caustic paths; 0 is no clamp); None: as it is."""
     scene = scene_of(scene)
     scene.render.engine = "CYCLES"
     scene.cycles.device = "CPU"
     scene.cycles.samples = int(samples)
     scene.cycles.seed = int(seed)
     scene.cycles.use_animated_seed = False
-    scene.cycles.use_denoising = bool(denoise)
+    if denoise is not None:
+        scene.cycles.use_denoising = bool(denoise)
+        if denoise:
+            scene.cycles.denoiser = "OPENIMAGEDENOISE"
+            scene.cycles.denoising_input_passes = "RGB_ALBEDO_NORMAL"
+            scene.cycles.denoising_prefilter = "FAST"  # as clean as ACCURATE here, a third of the passes
+    if clamp is not None:
+        scene.cycles.sample_clamp_indirect = float(clamp)
     scene.cycles.use_adaptive_sampling = False
     if resolution is not None:
         width, height = (int(v) for v in resolution)
@@ -72,12 +88,13 @@ def _write_render(scene, filepath):
     bpy.ops.render.render(write_still=True, scene=scene.name)
 
 
-def render(path, samples=16, seed=0, resolution=None, denoise=False, scene=None, threads=None):
+def render(path, samples=16, seed=0, resolution=None, denoise=None, scene=None, threads=None):
     """Render the scene's camera view with Cycles on the CPU and write it to `path`, atomically.
 
     path: the image file; its extension picks the format (.png 8-bit RGBA, .exr
     float32, .jpg, .tif, ...). samples, seed, resolution (W, H), denoise, threads: see
-    `configure_cycles`. Returns the absolute path.
+    `configure_cycles` (denoise None: as the scene has it, off after `empty_scene`, on in a
+    scene made by `build_scene`). Returns the absolute path.
     """
     scene = configure_cycles(scene, samples, seed, resolution, denoise, threads)
     if scene.camera is None:
