@@ -121,25 +121,18 @@ def test_peak_memory_does_not_grow_with_the_ray_count():
     assert growth[1_500_000] - growth[30_000] < 20e6, growth
 
 
-def test_threads_are_restored_and_checked():
-    n = torch.get_num_threads()
-    scene = Scene(sources=[PointSource([0.0, 0.0, 0.0], rays=4000)], elements=[],
-                  detector=Detector([0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [4.0, 4.0], (8, 8)))
-    with torch.no_grad():
-        ref = trace(scene, dtype=torch.float64, chunk=500, threads=None)
-        for threads in ("auto", 1):
-            result = trace(scene, dtype=torch.float64, chunk=500, threads=threads)
-            assert torch.get_num_threads() == n
-            assert torch.allclose(result.image, ref.image, rtol=1e-12, atol=1e-18)
-        assert result.stats["threads"] == 1
-    with pytest.raises(ValueError, match="threads"):
-        trace(scene, threads=0)
+@pytest.fixture
+def two_threads():
+    """torch with two threads for the test (the suite may run on one: see conftest's add-on fixture)."""
+    saved = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield 2
+    torch.set_num_threads(saved)
 
 
-def test_auto_threads_keep_torchs_count_unless_one_is_clearly_faster():
+def test_auto_threads_keep_torchs_count_unless_one_is_clearly_faster(two_threads):
     n = torch.get_num_threads()
-    if n == 1:
-        pytest.skip("one thread only: nothing to choose")
+    assert n == two_threads
     busy = {"now": False}
     asked = []
 
@@ -160,6 +153,23 @@ def test_auto_threads_keep_torchs_count_unless_one_is_clearly_faster():
     assert torch.get_num_threads() == n
     # Chunks too small for torch to split: nothing timed.
     assert not tracer_module._Threads("auto", 100, 4096, torch.float32, probe).auto
+
+
+def test_threads_are_restored_and_checked(two_threads):
+    """`auto` (a chunk of 70,000 rays: long enough to be timed), one thread and torch's
+    setting give the same image, and torch's thread count is as it was after each."""
+    n = torch.get_num_threads()
+    scene = Scene(sources=[PointSource([0.0, 0.0, 0.0], rays=70000)], elements=[],
+                  detector=Detector([0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [4.0, 4.0], (8, 8)))
+    with torch.no_grad():
+        ref = trace(scene, dtype=torch.float64, threads=None)
+        for threads in ("auto", 1):
+            result = trace(scene, dtype=torch.float64, threads=threads)
+            assert torch.get_num_threads() == n
+            assert torch.allclose(result.image, ref.image, rtol=1e-12, atol=1e-18)
+            assert result.stats["threads"] in ((1, n) if threads == "auto" else (1,))
+    with pytest.raises(ValueError, match="threads"):
+        trace(scene, threads=0)
 
 
 def test_requests_beyond_the_limits_are_refused_up_front_naming_the_key(tmp_path):
