@@ -10,8 +10,8 @@ round, as another user's job would. The cases:
   - the same with `OMP_WAIT_POLICY=PASSIVE` (idle threads sleep at once);
   - the same with `GOMP_SPINCOUNT=10000` (idle threads spin less before they sleep);
   - one thread (`--threads 1`);
-  - `--threads auto`, the default: chunk 0 on one thread, then chunk 1 with torch's
-    threads against chunk 2 on one, the faster kept (timed again as the trace goes on).
+  - `--threads auto`, the default: a few elementwise operations timed with torch's threads
+    and with one before the first chunk and every 16 chunks, the faster kept.
 """
 import argparse
 import json

@@ -17,7 +17,7 @@ ACCOUNTS = ("detected", "absorbed", "escaped", "lost")
 SPECTRAL_MAX = 64  # up to this many distinct wavelengths get a detector image each
 # Rays traced together: big enough that Python's per-operation cost is small beside the
 # arithmetic, small enough that a chunk's columns stay in the cores' L2 caches. Measured
-# on the achromat (benchmarks/bench_lens.py --chunks): see README's lens table.
+# on the achromat (benchmarks/bench_lens.py --chunk N): see README's lens section.
 CHUNK = 131072
 UNITS_PER_MM = {"mm": 1.0, "um": 1e3, "cm": 0.1, "m": 1e-3, "in": 1 / 25.4}
 
@@ -432,9 +432,10 @@ def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", esc
     a budget in bytes for a trace without gradients (the chunk is made small enough to
     stay within it; with gradients the graph of every chunk is kept until backward).
     `progress(done, total)`: called after each chunk. `threads`: "auto" (the default)
-    times chunks with torch's threads and with one, and goes on with the faster: on a
-    machine whose cores are busy with other work torch's threads wait on each other, one
-    thread does not; an int: that many threads for this trace; None: torch's setting.
+    times a few operations with torch's threads and with one before the first chunk and
+    every 16 chunks (`_Threads`), and goes on with the faster: on a machine whose cores are
+    busy with other work torch's threads wait on each other, one thread does not; an int:
+    that many threads for this trace; None: torch's setting.
     The thread setting is restored afterwards. Returns a `TraceResult` (image `[H, W]` or
     None, paths or None, stats).
     """
@@ -472,18 +473,16 @@ def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", esc
     emitted = torch.zeros((), dtype=dtype, device=device)
     bounces = 0
     chunks = -(-m0 // chunk)
-    pool = _Threads(threads, chunks, min(chunk, m0), dtype)
+    pool = _Threads(threads, min(chunk, m0), dtype)
     try:
         for k in range(chunks):
             first = k * chunk
             stop = min(first + chunk, m0)
-            start = time.perf_counter()
             pool.before(k)
             rays_k = part(first, stop)
             emitted = emitted + rays_k.power.sum()
             tracer.begin(rays_k, first)
             bounces = max(bounces, tracer.run(rays_k, scene.max_bounces))
-            pool.after(k, time.perf_counter() - start, stop - first)
             if progress is not None:
                 progress(stop, m0)
     finally:
@@ -520,7 +519,9 @@ def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", esc
 
 
 # Bytes of working memory per ray of a chunk (float32, float64), without gradients or kept
-# paths: measured on the built-in scenes (benchmarks/bench_memory.py) and rounded up.
+# paths: the peak's growth per ray at chunks of 64K to 256K rays of the built-in achromat
+# scene (`benchmarks/bench_memory.py --per-ray`: float32 590 to 770, float64 1,040 to
+# 1,350), rounded up.
 BYTES_PER_RAY = {4: 900, 8: 1400}
 MIN_CHUNK = 1024
 
@@ -581,7 +582,7 @@ class _Threads:
     AGAIN = 16
     PARALLEL = 65536  # torch splits elementwise work among threads from 32,768 elements on
 
-    def __init__(self, threads, chunks, chunk=PARALLEL, dtype=torch.float32, probe=None):
+    def __init__(self, threads, chunk=PARALLEL, dtype=torch.float32, probe=None):
         self.n = torch.get_num_threads()
         if threads not in ("auto", None) and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
             raise ValueError(f"threads: expected 'auto', None or an integer >= 1, got {threads!r}")
@@ -608,9 +609,6 @@ class _Threads:
         t_1 = min(self.probe(1), self.probe(1))
         self.chosen = 1 if t_1 < 0.9 * t_n else self.n
         torch.set_num_threads(self.chosen)
-
-    def after(self, k, seconds, rays):
-        pass
 
     def close(self):
         if torch.get_num_threads() != self.n:

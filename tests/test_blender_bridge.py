@@ -17,6 +17,7 @@ import mathutils  # noqa: E402
 import core  # noqa: E402
 from core.detector import Detector  # noqa: E402
 from odak_blender import blender  # noqa: E402
+from reference import erode  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -573,16 +574,6 @@ def test_save_reset_reopen(tmp_path, scene):
     assert scene.render.engine == "CYCLES"
 
 
-def _erode(mask):
-    """The mask without its boundary pixels (4-neighbourhood)."""
-    out = mask.copy()
-    out[1:] &= mask[:-1]
-    out[:-1] &= mask[1:]
-    out[:, 1:] &= mask[:, :-1]
-    out[:, :-1] &= mask[:, 1:]
-    return out
-
-
 @pytest.mark.parametrize("kind", CAMERA_KINDS)
 def test_render_puts_the_sphere_where_the_core_camera_sees_it(tmp_path, scene, kind):
     camera = make_camera(kind)
@@ -597,7 +588,7 @@ def test_render_puts_the_sphere_where_the_core_camera_sees_it(tmp_path, scene, k
     lit = pixels[..., :3].mean(-1) > 0.5
     assert 100 < hit.sum() < 72 * 96 / 2
     # Away from the silhouette (anti-aliased edge pixels), every pixel agrees.
-    inside, outside = _erode(hit), _erode(~hit)
+    inside, outside = erode(hit), erode(~hit)
     assert lit[inside].all(), f"{(~lit[inside]).sum()} pixels inside the core's silhouette are dark"
     assert not lit[outside].any(), f"{lit[outside].sum()} pixels outside the core's silhouette are lit"
     assert (pixels[outside][:, :3] == 0).all()  # the black background

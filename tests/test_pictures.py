@@ -15,6 +15,7 @@ import torch
 from core.scene import Scene, trace
 from core.scene_file import SceneFileError, load_scene
 from core.sources import CollimatedSource, ConeSource, PointSource
+from reference import erode
 
 F64 = torch.float64
 
@@ -317,23 +318,14 @@ def test_the_studio_world_lets_glass_and_mirrors_be_seen(blender, tmp_path):
         background = pixels[~(masks["mirror"] | masks["glass"])]
         contrast[style] = {"background": float(background.mean(1).std())}
         for name, mask in masks.items():
-            inside = pixels[_erode(mask)].mean(0)
-            ring = pixels[_erode(_grow(mask, 4) & ~_grow(mask, 1))].mean(0)
-            contrast[style][name] = float(np.abs(inside - ring).max() + pixels[_erode(mask)].mean(1).std())
+            inside = pixels[erode(mask)].mean(0)
+            ring = pixels[erode(_grow(mask, 4) & ~_grow(mask, 1))].mean(0)
+            contrast[style][name] = float(np.abs(inside - ring).max() + pixels[erode(mask)].mean(1).std())
     # A uniform world: the background is flat, and the mirror ball shows nothing but it.
     assert contrast["uniform"]["background"] < 0.01 and contrast["uniform"]["mirror"] < 0.02
     # The studio: a background with structure (floor, horizon, sky), both balls stand out.
     assert contrast["studio"]["background"] > 0.05
     assert contrast["studio"]["mirror"] > 0.08 and contrast["studio"]["glass"] > 0.08
-
-
-def _erode(mask):
-    out = mask.copy()
-    out[1:] &= mask[:-1]
-    out[:-1] &= mask[1:]
-    out[:, 1:] &= mask[:, :-1]
-    out[:, :-1] &= mask[:, 1:]
-    return out
 
 
 def _grow(mask, steps):

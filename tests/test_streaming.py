@@ -140,7 +140,7 @@ def test_auto_threads_keep_torchs_count_unless_one_is_clearly_faster(two_threads
         asked.append(threads)
         return 1.0 if threads == 1 else 3.0 if busy["now"] else 0.95
 
-    pool = tracer_module._Threads("auto", 100, 131072, torch.float32, probe)
+    pool = tracer_module._Threads("auto", 131072, torch.float32, probe)
     plan = []
     for k in range(40):
         busy["now"] = k >= 10
@@ -152,7 +152,7 @@ def test_auto_threads_keep_torchs_count_unless_one_is_clearly_faster(two_threads
     pool.close()
     assert torch.get_num_threads() == n
     # Chunks too small for torch to split: nothing timed.
-    assert not tracer_module._Threads("auto", 100, 4096, torch.float32, probe).auto
+    assert not tracer_module._Threads("auto", 4096, torch.float32, probe).auto
 
 
 def test_threads_are_restored_and_checked(two_threads):
