@@ -12,11 +12,14 @@ from .aperture import Aperture
 
 class Tessellation(NamedTuple):
     """Triangles for drawing: `vertices [V, 3]`, `faces [F, 3]` (right-hand rule gives the
-    surface's normal side) and `normals [V, 3]` (smooth shading) or None (flat)."""
+    surface's normal side), `normals [V, 3]` (smooth shading) or None (flat), and `error`:
+    the measured largest distance of the drawn triangles from the true surface, for
+    surfaces drawn to an error bound (None where the drawing is exact or not measured)."""
 
     vertices: torch.Tensor
     faces: torch.Tensor
     normals: Optional[torch.Tensor] = None
+    error: Optional[float] = None
 
 
 class Surface:

@@ -410,13 +410,22 @@ def add_planar_mesh(surface, name="planar mesh", material=None, collection=None)
     return obj
 
 
-def _tessellation(drawn, detail=None):
-    """`(vertices, faces, normals)` of a core surface (its `tessellate(detail)`) or of a
-    `core.surfaces.Tessellation` (or any `(vertices, faces, normals)` triple) as given."""
+def _drawing(drawn, detail=None):
+    """`(vertices, faces, normals, error)` of a core surface (its `tessellate(detail)`) or of a
+    `core.surfaces.Tessellation` (or any `(vertices, faces, normals)` triple, error None) as
+    given; `error` is the drawing's measured largest distance from the true surface, or None."""
     from core.surfaces import Tessellation
 
-    vertices, faces, normals = drawn if isinstance(drawn, (Tessellation, tuple)) else drawn.tessellate(detail)
-    return vertices, faces, normals
+    given = drawn if isinstance(drawn, (Tessellation, tuple)) else drawn.tessellate(detail)
+    if len(given) < 3:
+        raise ValueError(f"surface: expected a Tessellation or (vertices, faces, normals), got {len(given)} items")
+    error = given[3] if len(given) > 3 else None
+    return given[0], given[1], given[2], (None if error is None else float(error))
+
+
+def _tessellation(drawn, detail=None):
+    """`(vertices, faces, normals)` of a core surface or a Tessellation (see `_drawing`)."""
+    return _drawing(drawn, detail)[:3]
 
 
 def add_tessellated(surface, name="surface", material=None, collection=None, detail=None, kind=None):
@@ -425,12 +434,16 @@ def add_tessellated(surface, name="surface", material=None, collection=None, det
     vertices welded, so a closed solid is a closed manifold; smooth shading from its
     normals where it gives them, with the creases (a vertex given twice, with two normals)
     kept sharp; flat faces where it gives none. `obj['odak_kind']` is `kind`, else the
-    surface's `kind`, else 'tessellation'. Returns the object."""
-    vertices, faces, normals = _tessellation(surface, detail)
+    surface's `kind`, else 'tessellation'. Where the drawing carries its measured `error`
+    (a surface drawn to an error bound), `obj['odak_drawn_error']` holds it (scene units: the
+    largest distance of the drawn triangles from the true surface). Returns the object."""
+    vertices, faces, normals, error = _drawing(surface, detail)
     obj = add_mesh(vertices, faces, name=name, material=material, normals=normals, weld=True, collection=collection)
     from core.surfaces import Tessellation
 
     obj["odak_kind"] = kind or ("tessellation" if isinstance(surface, (Tessellation, tuple)) else surface.kind)
+    if error is not None:
+        obj["odak_drawn_error"] = error
     return obj
 
 
@@ -438,11 +451,14 @@ def add_pieces(pieces, name="pieces", collection=None, kind="pieces"):
     """Several tessellations as one mesh object, each piece welded on its own (pieces that
     touch, like the two glasses of a cemented doublet, stay separate closed solids) with
     its own material slot. pieces: `[(material or None, Tessellation or core surface)]`.
-    Returns the object; face `i` of piece `k` has `material_index` k."""
-    parts = []
+    Returns the object; face `i` of piece `k` has `material_index` k; where a piece carries
+    its measured drawing error, `obj['odak_drawn_error']` is the largest of them."""
+    parts, errors = [], []
     for k, (material, drawn) in enumerate(pieces):
-        vertices, faces, normals = _tessellation(drawn)
+        vertices, faces, normals, error = _drawing(drawn)
         parts.append(_prepare(vertices, faces, normals, True, name=f"pieces[{k}].vertices"))
+        if error is not None:
+            errors.append(error)
     if not parts:
         raise ValueError("pieces: expected at least one (material, tessellation) pair")
     offsets = np.cumsum([0] + [p[0].shape[0] for p in parts])[:-1]
@@ -456,7 +472,10 @@ def add_pieces(pieces, name="pieces", collection=None, kind="pieces"):
                            np.concatenate([np.full(len(p[1]), k, dtype=np.int32) for k, p in enumerate(parts)]))
     for material, _ in pieces:
         mesh.materials.append(material)
-    return new_object(name, mesh, collection, kind=kind)
+    obj = new_object(name, mesh, collection, kind=kind)
+    if errors:
+        obj["odak_drawn_error"] = max(errors)
+    return obj
 
 
 def _flat_corners(vertices, faces):
