@@ -62,6 +62,9 @@ class Implicit(Surface):
     """
 
     kind = "implicit"
+    # The Newton iteration stops when no step moves t by more than this many units in the
+    # last place of t (a class default; set it on an instance to trade time for error).
+    newton_ulps = 4.0
 
     def __init__(self, function, bounds, parameters=None, lipschitz=None, tolerance=None, draw_error=None):
         if not callable(function):
@@ -168,7 +171,7 @@ class Implicit(Surface):
                 sign = sign.index_put((rows,), torch.where(side == 0, torch.ones_like(side), side))
                 sign = torch.where(sign == 0, torch.ones_like(sign), sign)
             tolerance = max(self.tolerance, 64 * torch.finfo(o.dtype).eps) * diagonal
-            t, found, info = nearest_root(self.value, self._slope, od, dd, t_lo, leave, L, tolerance, sign)
+            t, found, info = nearest_root(self.value, self._slope, od, dd, t_lo, leave, L, tolerance, sign, ulps=self.newton_ulps)
         self.last_info = info
         if info["violations"] and self.lipschitz is None:  # the estimate was no bound somewhere: safer next time
             self._estimate = max(self._estimate, info["lipschitz"])

@@ -134,9 +134,9 @@ def nearest_root(value, slope, o, d, t_lo, t_hi, lipschitz, tolerance, sign=None
                 done = rows[hit]
                 found[done] = True
                 lo_out[done], hi_out[done], f_lo_out[done] = t[hit], t_new[hit], f[hit]
-                keep = ~stop
+                keep = (~stop).nonzero().squeeze(1)
                 rows, t, f, s0, L, tol, end, oo, dd, omega, near = (
-                    x[keep] for x in (rows, t_new, f_new, s0, L, tol, end, oo, dd, omega, near))
+                    x.index_select(0, keep) for x in (rows, t_new, f_new, s0, L, tol, end, oo, dd, omega, near))
             else:
                 t, f = t_new, f_new
         info["unresolved"] = int(rows.numel())
@@ -168,7 +168,8 @@ def nearest_root(value, slope, o, d, t_lo, t_hi, lipschitz, tolerance, sign=None
                 # Converged: the step, or the bracket, within `ulps` units in the last place.
                 going = ((new - t).abs() > ulp) & (hi - lo > ulp)
                 if not bool(going.all()):
-                    rows, new, lo, hi, oo, dd, side = (x[going] for x in (rows, new, lo, hi, oo, dd, side))
+                    keep = going.nonzero().squeeze(1)
+                    rows, new, lo, hi, oo, dd, side = (x.index_select(0, keep) for x in (rows, new, lo, hi, oo, dd, side))
                 t = new
         return t_out, found, info
 
