@@ -13,6 +13,7 @@ import tomllib
 import torch
 
 from . import materials
+from .expressions import FUNCTIONS, RESERVED, ExpressionError, compile_expression
 from .detector import Detector
 from .interactions import INTERACTIONS
 from .elements import Element, Lens, Stop
@@ -149,6 +150,23 @@ def _string(value):
     return isinstance(value, str) and bool(value.strip()), value
 
 
+def _numbers(value):
+    ok = isinstance(value, list) and bool(value) and all(_number(v)[0] for v in value)
+    return ok, [float(v) for v in value] if ok else None
+
+
+def _booleans(value, size=2):
+    return isinstance(value, list) and len(value) == size and all(isinstance(v, bool) for v in value), value
+
+
+def _grid_or_file(value):
+    """A file name, or a list of lists of finite numbers (the rows' lengths are checked later)."""
+    if isinstance(value, str):
+        return bool(value.strip()), value
+    ok = isinstance(value, list) and bool(value) and all(_numbers(row)[0] for row in value)
+    return ok, [_numbers(row)[1] for row in value] if ok else None
+
+
 KINDS = {
     "number": (_number_text, _number),
     "integer": (lambda low=1, high=None: f"an integer >= {low}" + (f" and <= {high}" if high is not None else ""), _integer),
@@ -157,12 +175,17 @@ KINDS = {
     "rows": (lambda size=3, integer=False, low=None: f"a non-empty list of [{', '.join(['int' if integer else 'x'] * size)}] rows", _rows),
     "string": (lambda: "a non-empty string", _string),
     "boolean": (lambda: "true or false", lambda value: (isinstance(value, bool), value)),
+    "numbers": (lambda: "a non-empty list of numbers", _numbers),
+    "booleans": (lambda size=2: f"a list of {size} booleans (true or false)", _booleans),
+    "heights": (lambda: "a .npy or .png file name, or an inline array [[h, h, ...], ...] of numbers", _grid_or_file),
 }
 
 
 class _Context:
     def __init__(self, filename, text):
         self.filename, self.lines = filename, (text or "").splitlines()
+        # files a scene names (height fields) are relative to the scene file's folder
+        self.directory = os.path.dirname(os.path.abspath(filename)) if filename else os.getcwd()
 
     def line_of(self, path):
         """Best-effort line number of a key path such as `element[2].radius`."""
@@ -353,10 +376,264 @@ def _stop(reader, name, color):
     return Stop(name, reader.get("center", "vector", required=True), _direction(reader, "normal"), diameter, size, reader.get("up", "vector"), color)
 
 
+# ------------------------------------------------------- implicit, parametric, height fields
+class _Field:
+    """F(points [m, 3], **parameters) from an expression in x, y, z (picklable: it holds the text)."""
+
+    def __init__(self, expression):
+        self.expression, self.text = expression, expression.text
+
+    def __call__(self, points, **parameters):
+        return self.expression(x=points[:, 0], y=points[:, 1], z=points[:, 2], **parameters)
+
+
+class _Patch:
+    """points(u [m], v [m], **parameters) -> [m, 3] from three expressions in u, v."""
+
+    def __init__(self, x, y, z):
+        self.coordinates, self.text = (x, y, z), f"({x.text}, {y.text}, {z.text})"
+
+    def __call__(self, u, v, **parameters):
+        return torch.stack([c(u=u, v=v, **parameters) for c in self.coordinates], -1)
+
+
+class _Profile:
+    """f(u [m], **parameters) -> [m] from an expression in u (a surface of revolution's profile)."""
+
+    def __init__(self, expression):
+        self.expression, self.text = expression, expression.text
+
+    def __call__(self, u, **parameters):
+        return self.expression(u=u, **parameters)
+
+
+def _parameters(reader, coordinates):
+    """The `parameters` table: name -> finite number, names clear of coordinates and functions."""
+    reader.used.add("parameters")
+    table = reader.table.get("parameters", {})
+    key = reader.key("parameters")
+    if not isinstance(table, dict):
+        raise reader.context.error(key, f"expected a table of numbers such as {{ a = 0.1 }}, got {_describe(table)}")
+    out = {}
+    for name, value in table.items():
+        if not name.isidentifier() or name.startswith("_"):
+            raise reader.context.error(key, f"expected parameter names such as a or k2 (letters, digits and _, not starting with _), got {name!r}")
+        if name in coordinates:
+            raise reader.context.error(f"{key}.{name}", f"the parameter name {name!r} is taken by a coordinate "
+                                       f"({', '.join(coordinates)}); choose another name")
+        if name in RESERVED:
+            what = f"the function {name}()" if name in FUNCTIONS else f"the constant {name}"
+            raise reader.context.error(f"{key}.{name}", f"the parameter name {name!r} is taken by {what} of expressions; "
+                                       "choose another name")
+        ok, number = _number(value)
+        if not ok:
+            raise reader.context.error(f"{key}.{name}", f"expected a finite number, got {_describe(value)}")
+        out[name] = number
+    return out
+
+
+def _expression(reader, name, names):
+    """The required expression key `name`, compiled; its errors name the key."""
+    text = reader.get(name, "string", required=True)
+    try:
+        return compile_expression(text, names, reader.key(name))
+    except ExpressionError as error:
+        raise reader.context.error(error.key, error.reason) from None
+
+
+def _unused(reader, parameters, expressions):
+    used = set().union(*(e.names for e in expressions))
+    keys = [e.key.rsplit(".", 1)[-1] for e in expressions]
+    keys = keys[0] if len(keys) == 1 else ", ".join(keys[:-1]) + " or " + keys[-1]
+    for name in parameters:
+        if name not in used:
+            raise reader.context.error(f"{reader.key('parameters')}.{name}", f"unused parameter {name!r}: not used by {keys}")
+
+
+def _range(reader, name):
+    value = reader.get(name, "vector", size=2, required=True)
+    if not value[0] < value[1]:
+        reader.fail(name, f"[{name}0, {name}1] with {name}0 < {name}1", value)
+    return tuple(value)
+
+
+def _bounds(reader, name="bounds"):
+    rows = reader.get(name, "rows", required=True)
+    if len(rows) != 2:
+        reader.fail(name, "two rows [[lo x, y, z], [hi x, y, z]]", reader.table[name])
+    lo, hi = rows
+    bad = [i for i in range(3) if not lo[i] < hi[i]]
+    if bad:
+        i = bad[0]
+        raise reader.context.error(reader.key(name), f"expected lo < hi on every axis, got lo {lo} and hi {hi} "
+                                   f"({'xyz'[i]}: {lo[i]:g} >= {hi[i]:g})")
+    return (lo, hi)
+
+
+def _construct(reader, constructor, *args, **kwargs):
+    """Calls a surface's constructor; its ValueError `key: reason` is reported at that key."""
+    try:
+        return constructor(*args, **kwargs)
+    except (ValueError, TypeError) as error:
+        text = str(error)
+        key, _, rest = text.partition(": ")
+        if rest and re.fullmatch(r"[A-Za-z_]\w*(\[\d+\])?(\.[A-Za-z_]\w*)*", key) and key.split(".")[0].split("[")[0] in reader.table:
+            raise reader.context.error(reader.key(key), rest) from None
+        raise reader.context.error(reader.path, text) from None
+
+
+def _implicit(reader):
+    from .surfaces.implicit import Implicit
+
+    coordinates = ("x", "y", "z")
+    parameters = _parameters(reader, coordinates)
+    expression = _expression(reader, "expression", coordinates + tuple(parameters))
+    _unused(reader, parameters, [expression])
+    bounds = _bounds(reader)
+    lipschitz = reader.get("lipschitz", "number", low=0.0, low_open=True)
+    return _construct(reader, Implicit, _Field(expression), bounds, parameters, lipschitz)
+
+
+def _torus(reader):
+    from .surfaces.implicit import torus
+
+    major = reader.get("major_radius", "number", required=True, low=0.0, low_open=True)
+    minor = reader.get("minor_radius", "number", required=True, low=0.0, low_open=True)
+    if not minor < major:
+        reader.fail("minor_radius", f"a number below major_radius = {major:g}", reader.table["minor_radius"])
+    return _construct(reader, torus, major, minor, reader.get("center", "vector", default=[0.0, 0.0, 0.0]),
+                      _direction(reader, "axis", [0.0, 0.0, 1.0]))
+
+
+def _superellipsoid(reader):
+    from .surfaces.implicit import superellipsoid
+
+    return _construct(reader, superellipsoid, reader.get("radii", "vector", required=True, low=0.0, low_open=True),
+                      reader.get("exponents", "vector", size=2, default=[1.0, 1.0], low=0.0, low_open=True),
+                      reader.get("center", "vector", default=[0.0, 0.0, 0.0]))
+
+
+def _gyroid(reader):
+    from .surfaces.implicit import gyroid
+
+    return _construct(reader, gyroid, reader.get("period", "number", required=True, low=0.0, low_open=True),
+                      reader.get("thickness", "number", required=True, low=0.0, low_open=True), _bounds(reader))
+
+
+def _parametric(reader):
+    from .surfaces.parametric import Parametric
+
+    coordinates = ("u", "v")
+    parameters = _parameters(reader, coordinates)
+    x, y, z = (_expression(reader, name, coordinates + tuple(parameters)) for name in ("x", "y", "z"))
+    _unused(reader, parameters, [x, y, z])
+    periodic = reader.get("periodic", "booleans", default=[False, False])
+    return _construct(reader, Parametric, _Patch(x, y, z), _range(reader, "u"), _range(reader, "v"), parameters,
+                      tuple(periodic))
+
+
+def _revolution(reader):
+    from .surfaces.parametric import revolution
+
+    parameters = _parameters(reader, ("u",))
+    radius, height = (_expression(reader, name, ("u",) + tuple(parameters)) for name in ("radius", "height"))
+    _unused(reader, parameters, [radius, height])
+    return _construct(reader, revolution, _Profile(radius), _Profile(height), _range(reader, "u"),
+                      reader.get("center", "vector", default=[0.0, 0.0, 0.0]), _direction(reader, "axis", [0.0, 0.0, 1.0]),
+                      parameters)
+
+
+def _zernike(reader):
+    from .surfaces.parametric import zernike
+
+    coefficients = reader.get("coefficients", "numbers", required=True)
+    return _construct(reader, zernike, coefficients, reader.get("radius", "number", required=True, low=0.0, low_open=True),
+                      reader.get("center", "vector", default=[0.0, 0.0, 0.0]), _direction(reader, "axis", [0.0, 0.0, 1.0]))
+
+
+MIN_HEIGHTS = 4  # a height field's grid has at least this many points along each side
+LUMA = (0.2126, 0.7152, 0.0722)  # Rec. 709 luminance of an RGB height image's values
+
+
+def _heights_png(reader, path):
+    import numpy as np
+    from PIL import Image
+
+    key = reader.key("heights")
+    try:
+        with Image.open(path) as image:
+            image.load()
+            mode = image.mode
+            if mode in ("I;16", "I;16B", "I;16L", "I"):
+                grey, full = np.asarray(image, dtype=np.float64), 65535.0
+            else:
+                if mode in ("P", "PA", "1", "CMYK", "YCbCr", "LAB", "HSV"):
+                    image, mode = image.convert("RGB"), "RGB"
+                values = np.asarray(image, dtype=np.float64)
+                full = 255.0
+                if values.ndim == 3:  # L+alpha or RGB(A): the alpha channel is ignored
+                    values = values[..., 0] if values.shape[-1] <= 2 else values[..., :3] @ np.array(LUMA)
+                grey = values
+    except (OSError, Image.DecompressionBombError) as error:
+        raise reader.context.error(key, f"cannot read the PNG file {path!r} ({error})") from None
+    return grey[::-1] / full  # the image's top row is the +y edge: the grid's last row
+
+
+def _heights(reader):
+    """The grid of control heights [ny, nx] as `Heightfield` takes it (row j at
+    y = -h/2 + j h / (ny - 1)): a .npy file or an inline array as given, a PNG flipped
+    (its top row is the +y edge, as the image is seen)."""
+    import numpy as np
+
+    key = reader.key("heights")
+    value = reader.get("heights", "heights", required=True)
+    if isinstance(value, str):
+        path = os.path.join(reader.context.directory, os.path.expanduser(value))
+        extension = os.path.splitext(value)[1].lower()
+        if extension not in (".npy", ".png"):
+            raise reader.context.error(key, f"expected a .npy or .png file, or an inline [[...]] array of numbers, got {value!r}")
+        if not os.path.isfile(path):
+            raise reader.context.error(key, f"no such file {value!r} (looked for {path})")
+        if extension == ".png":
+            heights, source = _heights_png(reader, path), f"the image {value!r}"
+        else:
+            try:
+                heights = np.load(path, allow_pickle=False)
+            except (OSError, ValueError) as error:
+                raise reader.context.error(key, f"cannot read the .npy file {value!r} ({error})") from None
+            if heights.dtype.kind not in "fiu":
+                raise reader.context.error(key, f"expected an array of numbers in {value!r}, got dtype {heights.dtype}")
+            source = f"the array in {value!r}"
+    else:
+        if len({len(row) for row in value}) != 1:
+            raise reader.context.error(key, f"expected rows of equal length, got lengths {[len(row) for row in value]}")
+        heights, source = np.array(value, dtype=np.float64), "the inline array"
+    if heights.ndim != 2 or min(heights.shape) < MIN_HEIGHTS:
+        raise reader.context.error(key, f"expected a 2-D grid of at least {MIN_HEIGHTS} x {MIN_HEIGHTS} heights, "
+                                   f"got {source} of shape {list(heights.shape)}")
+    heights = heights.astype(np.float64)
+    if not np.isfinite(heights).all():
+        row, column = np.argwhere(~np.isfinite(heights))[0]
+        raise reader.context.error(key, f"expected finite heights, got {heights[row, column]} at row {row}, column {column} of {source}")
+    return heights
+
+
+def _heightfield(reader):
+    from .surfaces.heightfield import Heightfield
+
+    heights = _heights(reader) * reader.get("height_scale", "number", default=1.0)
+    thickness = reader.get("thickness", "number", low=0.0, low_open=True)
+    return _construct(reader, Heightfield, torch.from_numpy(heights.copy()), reader.get("size", "vector", required=True, size=2, low=0.0, low_open=True),
+                      reader.get("center", "vector", required=True), _direction(reader, "normal", [0.0, 0.0, 1.0]),
+                      reader.get("up", "vector"), thickness)
+
+
 # The registry of shapes: name -> reader of its keys. A reader returns a surface (the
 # element's `material` then says what happens there) or a whole element (lens, stop).
 SURFACE_SHAPES = {"sphere": _sphere, "plane": _plane, "rectangle": _rectangle, "prism": _prism, "mesh": _mesh,
-                  "planar_mesh": _planar_mesh}
+                  "planar_mesh": _planar_mesh, "implicit": _implicit, "parametric": _parametric, "heightfield": _heightfield,
+                  "torus": _torus, "superellipsoid": _superellipsoid, "gyroid": _gyroid, "revolution": _revolution,
+                  "zernike": _zernike}
 ELEMENT_SHAPES = {"lens": _lens, "stop": _stop}
 SHAPES = tuple(SURFACE_SHAPES) + tuple(ELEMENT_SHAPES)
 
@@ -395,8 +672,8 @@ def _source(reader):
     return source
 
 
-def _direction(reader, name="direction"):
-    value = reader.get(name, "vector", required=True)
+def _direction(reader, name="direction", default=None):
+    value = reader.get(name, "vector", required=default is None, default=default)
     if not any(value):
         reader.fail(name, "a non-zero vector", value)
     return value

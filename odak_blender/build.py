@@ -16,7 +16,8 @@ def build_scene(scene, result=None, resolution=None, ray_radius=None, detail=Non
     cemented doublet), with the piece's glass or the element's mirror or absorber material.
     resolution: `(W, H)` overriding the camera's. Returns counts of what was made
     ('elements': elements, 'objects': their Blender objects). The Blender scene holds
-    exactly what the scene describes: no default cube, light or camera.
+    exactly what the scene describes: no default cube, light or camera. What each element
+    became (its objects, vertex and face counts, measured drawing error) is `last_drawn()`.
 
     From the scene's `render` settings: the world ('studio' by default, a procedural
     environment around `background` with its floor away from `world_up`, or 'uniform'),
@@ -30,9 +31,13 @@ def build_scene(scene, result=None, resolution=None, ray_radius=None, detail=Non
     blender.configure_cycles(made, samples=settings.get("samples", 32), seed=settings.get("seed", 0),
                              denoise=settings.get("denoise", True), clamp=settings.get("clamp", DEFAULT_CLAMP))
     counts = {"elements": 0, "objects": 0, "lights": 0, "ray segments": 0}
+    drawn = {}
     for element in scene.elements:
-        counts["objects"] += len(blender.add_element(element, detail=detail))
+        objects = blender.add_element(element, detail=detail)
+        drawn[_unique(drawn, element.name)] = drawn_figures(objects)
+        counts["objects"] += len(objects)
         counts["elements"] += 1
+    _last["drawn"] = drawn
     if scene.detector is not None:
         image = None
         if result is not None and result.image is not None:  # as detector.png shows it: by wavelength or grey
@@ -56,6 +61,38 @@ def build_scene(scene, result=None, resolution=None, ray_radius=None, detail=Non
         counts["camera"] = 1
         _last["size"] = (camera.width, camera.height)
     return counts
+
+
+def drawn_figures(objects):
+    """`{objects: [names], vertices: V, faces: F, max_distance: d or None}` of an element's
+    Blender objects: V and F as the meshes hold them (after welding), d the largest measured
+    distance of the drawn triangles from the true surface (`obj['odak_drawn_error']`) where a
+    piece was drawn to an error bound, else None."""
+    errors = [float(obj["odak_drawn_error"]) for obj in objects if "odak_drawn_error" in obj]
+    meshes = [obj.data for obj in objects if obj.type == "MESH"]
+    return {"objects": [obj.name for obj in objects],
+            "vertices": sum(len(mesh.vertices) for mesh in meshes),
+            "faces": sum(len(mesh.polygons) for mesh in meshes),
+            "max_distance": max(errors) if errors else None}
+
+
+def _unique(found, name):
+    key, n = name, 2
+    while key in found:
+        key, n = f"{name} ({n})", n + 1
+    return key
+
+
+def last_drawn():
+    """`{element name: drawn_figures(...)}` of the latest `build_scene` ({} before any)."""
+    return dict(_last.get("drawn", {}))
+
+
+def drawn_figure(drawn):
+    """The build stage's text for the drawings' error, 'max drawn distance 3.1e-04' (the
+    largest over the elements drawn to an error bound; '' where there are none)."""
+    errors = [d["max_distance"] for d in drawn.values() if d["max_distance"] is not None]
+    return f"max drawn distance {max(errors):.1e}" if errors else ""
 
 
 def render_size():

@@ -461,7 +461,9 @@ def run(scene=None, out="out", samples=None, resolution=None, draw_rays=None, re
     `render.png` and `scene.blend`; always `summary.json`. The summary holds the trace's
     `stats`, `lenses` (the first-order properties of each lens element, `lens_properties`),
     `spots` (per wavelength: the detected power, centroid and RMS radius of the spot on the
-    detector, `spots`), the stages with their times and figures, and the outputs. The rays
+    detector, `spots`), the stages with their times and figures, the outputs and, when
+    rendering, `drawn` (per element: its Blender objects, their vertex and face counts and the
+    measured largest distance of the drawing from the true surface, `build.drawn_figures`). The rays
     are streamed through the tracer in chunks that fit `memory` (bytes), whatever their
     number; on a terminal the trace stage shows its progress and the time left.
 
@@ -532,7 +534,7 @@ def _stages(outputs, scene, samples, resolution, draw_rays, render, rays, quiet,
                         f"power emitted {s['emitted_power']:.6g} = detected {s['detected_power']:.6g} + absorbed "
                         f"{s['absorbed_power']:.6g} + escaped {s['escaped_power']:.6g} + lost {s['lost_power']:.6g} "
                         f"(balance error {s['power_balance_error']:.1e})")
-    written = {}
+    written, drawn = {}, None
     if result.image is not None:
         with Stage("detector", log, quiet) as stage:
             image = result.image
@@ -560,7 +562,11 @@ def _stages(outputs, scene, samples, resolution, draw_rays, render, rays, quiet,
 
         with Stage("build", log, quiet) as stage:
             counts = build.build_scene(scene_obj, result, resolution=resolution)
+            drawn = build.last_drawn()
             stage.figure = ", ".join(f"{v} {k}" for k, v in counts.items())
+            distance = build.drawn_figure(drawn)
+            if distance:
+                stage.figure += f"; {distance} (drawn triangles from the true surfaces)"
         with Stage("render", log, quiet) as stage:
             blender.render(outputs.path("render.png"), samples=samples, seed=settings.get("seed", 0))
             written["render"] = "render.png"
@@ -574,5 +580,7 @@ def _stages(outputs, scene, samples, resolution, draw_rays, render, rays, quiet,
     finals = {key: outputs.final(name) for key, name in written.items()}
     summary = {"scene": scene_obj.name, "file": path, "stats": result.stats, "lenses": lenses,
                "spots": found, "detector": shown if result.image is not None else None, "stages": log, "outputs": finals}
+    if drawn is not None:  # rendered: what each element became in Blender
+        summary["drawn"] = drawn
     write_atomic(outputs.path("summary.json"), json.dumps(summary, indent=2).encode())
     return summary, set(written.values())

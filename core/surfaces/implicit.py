@@ -210,10 +210,10 @@ class Implicit(Surface):
         from .contour import contour
 
         surface = self.to(torch.float64, "cpu")
+        parameters = {k: v.detach() for k, v in surface.parameters.items()}
 
-        def field(points):
-            with torch.no_grad():
-                return surface.value(points)
+        def field(points):  # differentiable in the points (contour takes grad F by autograd)
+            return surface.function(points, **parameters)
 
         return contour(field, (surface.lo, surface.hi), self.draw_error if detail is None else float(detail))
 

@@ -33,7 +33,9 @@ from ._scene import add_light, empty_scene, set_background
 def add_surface(surface, name=None, material=None, collection=None, detail=None):
     """Any core surface as a Blender mesh object, drawn from its own `tessellate(detail)`:
     smooth shading where the surface is smooth. `detail` goes to `tessellate` (for an
-    infinite plane the square's side; for a sphere the icosphere level). Returns the object."""
+    infinite plane the square's side; for a sphere the icosphere level). A surface drawn to an
+    error bound (implicit, parametric, height field) gives its measured error, which lands in
+    `obj['odak_drawn_error']`. Returns the object."""
     from core.raytracing import planar_mesh
     from core.surfaces import Surface
 
@@ -48,7 +50,8 @@ def add_element(element, collection=None, detail=None):
     per piece of its `drawables(detail)`: each named by the piece, welded into one closed
     manifold where the piece is a solid (a lens: one per glass), with its glass material
     (the index at 587.6 nm, the element's `color` as a tint) where the piece carries a
-    material, else the element's own (mirror, dark absorber). Returns the objects."""
+    material, else the element's own (mirror, dark absorber). A piece whose Tessellation
+    carries its measured `error` keeps it as `obj['odak_drawn_error']`. Returns the objects."""
     color = element.color
     tint = {} if color is None else {"color": color}
     objects = []
