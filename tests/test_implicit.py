@@ -225,7 +225,7 @@ def test_gradcheck_detector_image_through_a_glass_torus():
     R = torch.tensor(R_MAJOR, dtype=F64, requires_grad=True)
     r = torch.tensor(R_MINOR, dtype=F64, requires_grad=True)
     image = image_of(R, r)
-    assert float(image.sum()) > 0
+    assert float(image.detach().sum()) > 0
     assert gradcheck(image_of, (R, r), eps=1e-7, atol=1e-5)
 
 

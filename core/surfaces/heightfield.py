@@ -32,15 +32,15 @@ Intersection of the top, in the project's two phases:
    (the derivative's convex hull), Gy alike: an exact Lipschitz bound. Where
    |d_z| > G |d_xy| (a caustic lens's beam, and 60-degree rays on gentle surfaces) the
    same bound shows dF/dt never changes sign: F is monotone along the ray, the span's two
-   ends bracket its only root, and a bracketed Newton iteration finds it directly. Other
-   rays are searched by a march that cannot step over a root: by default `curved_march`,
-   whose steps come from the exact bound on |d2F/dt2| (the second differences' convex
-   hull), or (`search = "lipschitz"`) the shared sphere tracer
-   `core.surfaces.march.nearest_root` with the Lipschitz bound, which crawls where a ray is
+   ends bracket its only root, and the shared refine `core.surfaces.march.bracketed_newton`
+   finds it directly. Other rays are searched by a march of `core.surfaces.march` that
+   cannot step over a root: by default `curved_march`, whose steps come from the exact
+   bound on |d2F/dt2| (the second differences' convex hull), or (`search = "lipschitz"`)
+   the sphere tracer `nearest_root` with the Lipschitz bound, which crawls where a ray is
    nearly tangent (|dF/dt| far below L) and hands the rays it leaves unresolved to
-   `curved_march`. Both end in Newton's method kept inside the bracket, in the trace's
-   dtype, to a few ulps. Two crossings closer together than `tolerance` may be passed
-   (a ray that close to tangency grazes past).
+   `curved_march`. Both end in that refine, Newton's method kept inside the bracket, in
+   the trace's dtype, to a few ulps. Two crossings closer together than `tolerance` may be
+   passed (a ray that close to tangency grazes past).
 2. one differentiable Newton step at the root, t = t* - F(o + t* d; heights) / (dF/dt),
    whose derivatives are the implicit function theorem's dt/dtheta = -(dF/dtheta) / (dF/dt):
    gradients reach the heights, ray origins and directions. The normal,
@@ -63,7 +63,7 @@ from .. import _checks, kernels
 from ..geometry import orthonormal_frame
 from .aperture import Aperture
 from .base import Surface, Tessellation, make_hit
-from .march import box_span, nearest_root
+from .march import _take, box_span, bracketed_newton, curved_march, nearest_root
 
 # B_k(u) = sum_p BASIS[p][k] u^p / 6: the uniform cubic B-spline's four pieces on one cell.
 BASIS = ((1.0, 4.0, 1.0, 0.0), (-3.0, 0.0, 3.0, 0.0), (3.0, -6.0, 3.0, 0.0), (-1.0, 3.0, -3.0, 1.0))
@@ -172,114 +172,6 @@ class SplineSample(torch.autograd.Function):
         if ctx.needs_input_grad[4]:
             grad_v = torch.addcmul(torch.addcmul(gh * hv, ghu, huv), ghv, hvv)
         return grad_table, None, None, grad_u, grad_v
-
-
-def _take(x, rows):
-    """`x[rows]` for sorted distinct `rows` (from `nonzero`); `x` itself when they are all of it."""
-    return x if rows.numel() == x.shape[0] else x.index_select(0, rows)
-
-
-def bracketed_newton(slope, o, d, lo, hi, f_lo, f_hi, ulps=4.0, steps=40, scale=0.0):
-    """Roots of F along rays `[k]` bracketed by `[lo, hi]` (F(lo) = f_lo and F(hi) = f_hi
-    of opposite signs, or one of them 0): Newton's method kept inside the bracket (a step
-    that leaves it is a bisection), from the regula falsi point, until no step moves t by
-    more than `ulps` units in its last place, or |F| is within `ulps` units of the last
-    place of |p_z| + `scale` (F = p_z - h, `scale` the size of the terms h sums: below
-    that F is rounding). `slope(p, d) -> (F, dF/dt)`, no gradients.
-    Returns `(t [k], iterations)`. (The refine of `march.nearest_root`, for brackets
-    known without a search.)"""
-    with torch.no_grad():
-        side = torch.sign(f_lo)
-        side = torch.where(side == 0, -torch.sign(f_hi), side)
-        den = f_lo - f_hi
-        t = torch.where(den != 0, lo + (hi - lo) * kernels.safe_divide(f_lo, den), lo)
-        t = torch.where(f_lo == 0, lo, torch.where(f_hi == 0, hi, torch.minimum(torch.maximum(t, lo), hi)))
-        out = t.clone()
-        rows = ((f_lo != 0) & (f_hi != 0)).nonzero().squeeze(1)
-        t, lo, hi, o, d, side = (_take(x, rows) for x in (t, lo, hi, o, d, side))
-        iterations = 0
-        for step in range(steps):
-            if rows.numel() == 0:
-                break
-            iterations = step + 1
-            p = torch.addcmul(o, t.unsqueeze(-1), d)
-            fv, df = slope(p, d)
-            same = torch.sign(fv) == side
-            lo, hi = torch.where(same, t, lo), torch.where(same, hi, t)
-            new = t - kernels.safe_divide(fv, df)
-            outside = ~((new >= lo) & (new <= hi)) | (df == 0) | ~torch.isfinite(new)
-            new = torch.where(outside, 0.5 * (lo + hi), new)
-            new = torch.where(fv == 0, t, new)
-            out = out.index_put((rows,), new)
-            ulp = ulps * kernels.eps(new) * new.abs().clamp(min=torch.finfo(new.dtype).tiny)
-            # F within a few ulps of the heights it is the difference of is rounding: done.
-            noise = ulps * kernels.eps(fv) * (2.0 * p[:, 2].abs() + fv.abs() + scale)
-            going = ((new - t).abs() > ulp) & (hi - lo > ulp) & (fv.abs() > noise)
-            if not bool(going.all()):
-                rows, new, lo, hi, o, d, side = (x[going] for x in (rows, new, lo, hi, o, d, side))
-            t = new
-        return out, iterations
-
-
-def curved_march(slope, o, d, t_lo, t_hi, curvature, tolerance, sign=None, max_steps=4096, scale=0.0):
-    """The nearest root of F in `[t_lo, t_hi]` along rays `[k]` given a bound on |d2F/dt2|
-    (`curvature` `[k]`): each step is the distance within which F cannot reach 0 by the
-    quadratic bound |F(t + s)| >= |F| - |F'| s - curvature s^2 / 2, the smaller positive root
-    s = 2 |F| / (sqrt(F'^2 + 2 curvature |F|) - sign(F) F'), at least `tolerance`, until F
-    changes sign; then `bracketed_newton`. It cannot step over a root either (but two closer
-    than `tolerance`), and unlike a Lipschitz step it converges fast where the ray is nearly
-    tangent (|F'| << the Lipschitz bound): like Newton's method near a simple root, and
-    linearly near a double one. `sign`: as for `march.nearest_root`; `scale`: as for
-    `bracketed_newton`. No gradients.
-    Returns `(t [k], found [k], steps, newton)`. (For height fields, whose curvature bound
-    is exact: the second differences of the control net; a candidate for core.surfaces.march.)"""
-    with torch.no_grad():
-        k = o.shape[0]
-        t_out = torch.zeros_like(t_lo)
-        found = torch.zeros(k, dtype=torch.bool, device=o.device)
-        lo_out, hi_out = torch.zeros_like(t_lo), torch.zeros_like(t_lo)
-        f_lo_out, f_hi_out = torch.zeros_like(t_lo), torch.zeros_like(t_lo)
-        rows = (t_lo <= t_hi).nonzero().squeeze(1)
-        t, end, K = t_lo[rows], t_hi[rows], curvature[rows]
-        oo, dd = o[rows], d[rows]
-        f, fp = slope(torch.addcmul(oo, t.unsqueeze(-1), dd), dd)
-        s0 = torch.sign(f) if sign is None else sign[rows].to(f.dtype)
-        exact = f == 0  # a start on a root (not a leaving ray): the root is t_lo
-        if sign is None and bool(exact.any()):
-            found[rows[exact]], t_out[rows[exact]] = True, t[exact]
-            keep = ~exact
-            rows, t, end, K, oo, dd, f, fp, s0 = (x[keep] for x in (rows, t, end, K, oo, dd, f, fp, s0))
-        steps = 0
-        for step in range(max_steps):
-            if rows.numel() == 0:
-                break
-            steps = step + 1
-            g, gp = (s0 * f).clamp(min=0.0), s0 * fp
-            den = torch.sqrt(torch.addcmul(gp * gp, 2.0 * K, g)) - gp
-            stride = torch.where(den > 0, 2.0 * g / torch.where(den > 0, den, torch.ones_like(den)), torch.full_like(g, math.inf))
-            t_new = torch.minimum(t + torch.clamp(stride, min=tolerance), end)
-            f_new, fp_new = slope(torch.addcmul(oo, t_new.unsqueeze(-1), dd), dd)
-            crossed = (torch.sign(f_new) != s0) | (f_new == 0)
-            stop = crossed | (t_new >= end)
-            if bool(stop.any()):
-                done = rows[crossed]
-                found[done] = True
-                lo_out[done], hi_out[done] = t[crossed], t_new[crossed]
-                f_lo_out[done], f_hi_out[done] = f[crossed], f_new[crossed]
-                keep = ~stop
-                rows, t, end, K, oo, dd, f, fp, s0 = (x[keep] for x in (rows, t_new, end, K, oo, dd, f_new, fp_new, s0))
-            else:
-                t, f, fp = t_new, f_new, fp_new
-        newton = 0
-        done = (found & (lo_out != hi_out)).nonzero().squeeze(1)
-        if done.numel():
-            f_lo = f_lo_out[done]
-            if sign is not None:
-                f_lo = torch.where(f_lo == 0, sign[done].to(f_lo.dtype) * torch.finfo(f_lo.dtype).tiny, f_lo)
-            roots, newton = bracketed_newton(slope, o[done], d[done], lo_out[done], hi_out[done], f_lo, f_hi_out[done],
-                                             scale=scale)
-            t_out[done] = roots
-        return t_out, found, steps, newton
 
 
 def _positive(value, name):
@@ -391,6 +283,12 @@ class Heightfield(Surface):
         extended net): F's rounding is a few ulps of it."""
         z_lo, z_hi = self.hull()[:2]
         return 4.0 * max(abs(z_lo), abs(z_hi))
+
+    def _terms(self):
+        """The size of the terms F = p_z - h sums at local points `[k, 3]`, 2 |p_z| plus
+        `rounding_scale`: the `scale` of the shared refine and search (`march`)."""
+        base = self.rounding_scale()
+        return lambda p: 2.0 * p[:, 2].abs() + base
 
     def curvature_bounds(self):
         """`(Kxx, Kxy, Kyy)` (floats): |h_xx| <= Kxx, |h_xy| <= Kxy, |h_yy| <= Kyy everywhere
@@ -578,7 +476,7 @@ class Heightfield(Surface):
                 keep = ((torch.sign(fa) != torch.sign(fb)) | (fb == 0)).nonzero().squeeze(1)
                 if keep.numel():
                     roots, info["newton"] = bracketed_newton(slope, *(_take(v, keep) for v in (oo, dd, a, b, fa, fb)),
-                                                             scale=self.rounding_scale())
+                                                             scale=self._terms())
                     rows = _take(rows, keep)
                     t = roots if rows.numel() == t.numel() else t.index_put((rows,), roots)
                     found = found.index_fill(0, rows, True)
@@ -633,24 +531,25 @@ class Heightfield(Surface):
         """The search for rays that are not monotone: `(t, found, info)`. `search` "curvature":
         `curved_march` with the exact curvature bound; "lipschitz": the shared sphere tracer
         `march.nearest_root` (at most SPHERE_STEPS steps), then `curved_march` for the rays it
-        did not find where it left some unresolved (rays nearly tangent to the surface, where
+        left unresolved (its `unresolved_rows`: rays nearly tangent to the surface, where
         |dF/dt| is far below the Lipschitz bound and sphere tracing crawls)."""
         info = dict(steps=0, newton=0, violations=0, unresolved=0, curved=0, curved_steps=0)
         again = (t_lo <= t_hi).nonzero().squeeze(1)
         t, found = torch.zeros_like(t_lo), torch.zeros_like(t_lo, dtype=torch.bool)
         if self.search == "lipschitz":
-            t, found, more = nearest_root(value, slope, o, d, t_lo, t_hi, lipschitz, tolerance, sign, max_steps=SPHERE_STEPS)
+            t, found, more = nearest_root(value, slope, o, d, t_lo, t_hi, lipschitz, tolerance, sign, max_steps=SPHERE_STEPS,
+                                          scale=self._terms())
+            again = more.pop("unresolved_rows")
             info.update(more)
             if not info["unresolved"]:
                 return t, found, info
-            again = (~found & (t_lo <= t_hi)).nonzero().squeeze(1)
         elif self.search != "curvature":
             raise ValueError(f"search: expected 'curvature' or 'lipschitz', got {self.search!r}")
         kxx, kxy, kyy = self.curvature_bounds()
         dd = d[again]
         bound = kxx * dd[:, 0] * dd[:, 0] + 2.0 * kxy * (dd[:, 0] * dd[:, 1]).abs() + kyy * dd[:, 1] * dd[:, 1]
         roots, hit, steps, newton = curved_march(slope, o[again], dd, t_lo[again], t_hi[again], bound, tolerance,
-                                                 None if sign is None else sign[again], scale=self.rounding_scale())
+                                                 None if sign is None else sign[again], scale=self._terms())
         t, found = t.index_put((again,), roots), found.index_put((again,), hit)
         info.update(curved=int(again.numel()), curved_steps=steps, newton=max(info["newton"], newton))
         return t, found, info

@@ -171,7 +171,9 @@ class Implicit(Surface):
                 sign = sign.index_put((rows,), torch.where(side == 0, torch.ones_like(side), side))
                 sign = torch.where(sign == 0, torch.ones_like(sign), sign)
             tolerance = max(self.tolerance, 64 * torch.finfo(o.dtype).eps) * diagonal
-            t, found, info = nearest_root(self.value, self._slope, od, dd, t_lo, leave, L, tolerance, sign, ulps=self.newton_ulps)
+            # F is known to rounding only: about eps L |p| from the rounding of the point alone.
+            t, found, info = nearest_root(self.value, self._slope, od, dd, t_lo, leave, L, tolerance, sign,
+                                          ulps=self.newton_ulps, scale=lambda p: L * kernels.inf_norm(p))
         self.last_info = info
         if info["violations"] and self.lipschitz is None:  # the estimate was no bound somewhere: safer next time
             self._estimate = max(self._estimate, info["lipschitz"])
@@ -252,9 +254,10 @@ def torus(major_radius, minor_radius, center=(0.0, 0.0, 0.0), axis=(0.0, 0.0, 1.
     """The torus of tube radius `minor_radius` around the circle of `major_radius` about
     `axis` through `center`: F = (sqrt(x^2 + y^2) - R)^2 + z^2 - r^2 in its frame (2 r times
     the distance from the tube near it). Both radii may be tensors that require grad."""
-    R, r = _positive(major_radius, "major_radius"), _positive(minor_radius, "minor_radius")
-    if not float(r) < float(R):
-        raise ValueError(f"minor_radius: expected a number below major_radius = {float(R):g}, got {float(r):g}")
+    _positive(major_radius, "major_radius"), _positive(minor_radius, "minor_radius")
+    Rf, rf = (float(v.detach()) if isinstance(v, torch.Tensor) else float(v) for v in (major_radius, minor_radius))
+    if not rf < Rf:
+        raise ValueError(f"minor_radius: expected a number below major_radius = {Rf:g}, got {rf:g}")
     center, frame = _frame(center, axis)
 
     def F(p, R, r):
@@ -262,7 +265,6 @@ def torus(major_radius, minor_radius, center=(0.0, 0.0, 0.0), axis=(0.0, 0.0, 1.
         rho = torch.sqrt(q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1])
         return (rho - R) ** 2 + q[:, 2] * q[:, 2] - r * r
 
-    Rf, rf = float(R), float(r)
     reach = Rf + rf
     corner = frame.abs() @ torch.tensor([reach, reach, rf], dtype=frame.dtype)
     box = torch.stack((center - 1.02 * corner, center + 1.02 * corner))
@@ -308,13 +310,14 @@ def gyroid(period, thickness, bounds, **options):
     is k times the signed distance from the box: the solid is closed by the box's faces."""
     period = _positive(period, "period")
     thickness = _positive(thickness, "thickness")
-    if not float(thickness) < 1.5:
-        raise ValueError(f"thickness: expected a number below 1.5 (|G| <= 1.5 everywhere), got {float(thickness):g}")
+    pf, tf = (float(v.detach()) if isinstance(v, torch.Tensor) else float(v) for v in (period, thickness))
+    if not tf < 1.5:
+        raise ValueError(f"thickness: expected a number below 1.5 (|G| <= 1.5 everywhere), got {tf:g}")
     box = _checks.as_tensor(bounds, "bounds", dtype=torch.float64)
     if box.shape != (2, 3) or not bool((box[0] < box[1]).all()):
         raise ValueError(f"bounds: expected [[lo x, y, z], [hi x, y, z]] with lo < hi, got {box.tolist()}")
     lo, hi = box[0], box[1]
-    k = 2.0 * math.pi / float(period)
+    k = 2.0 * math.pi / pf
 
     def F(p, period, thickness):
         w = (2.0 * math.pi) / period
@@ -326,7 +329,7 @@ def gyroid(period, thickness, bounds, **options):
     pad = 0.02 * (hi - lo)
     # Each partial derivative of G is at most 2 k, so |grad G| <= 2 sqrt(3) k; the box term's is k.
     options.setdefault("lipschitz", 2.0 * math.sqrt(3.0) * k * 1.01)
-    F.text = f"gyroid(period={float(period):g}, thickness={float(thickness):g})"
+    F.text = f"gyroid(period={pf:g}, thickness={tf:g})"
     return Implicit(F, torch.stack((lo - pad, hi + pad)), {"period": period, "thickness": thickness}, **options)
 
 
