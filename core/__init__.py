@@ -6,7 +6,7 @@ names; `core.Rays`, `core.Hit`, the surfaces and the elements are the structured
 from . import kernels, raytracing, tools
 from .camera import PinholeCamera
 from .ray import Hit, Rays
-from .surfaces import Mesh, Plane, Sphere, Surface, Triangles
+from .surfaces import Heightfield, Implicit, Mesh, Parametric, Plane, Sphere, Surface, Triangles
 
 __all__ = ["kernels", "raytracing", "tools", "Rays", "Hit", "Surface", "Sphere", "Plane", "Triangles", "Mesh",
-           "PinholeCamera"]
+           "Implicit", "Parametric", "Heightfield", "PinholeCamera"]

@@ -200,6 +200,9 @@ class Heightfield(Surface):
     # exact second-derivative bound) or "lipschitz" (`march.nearest_root`, sphere tracing
     # with the exact slope bound; slower where rays are nearly tangent). A class default.
     search = "curvature"
+    # The Newton iteration stops when no step moves t by more than this many units in the
+    # last place of t (a class default; set it on an instance to trade time for error).
+    newton_ulps = 4.0
 
     def __init__(self, heights, size, center=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0), up=None, thickness=None,
                  aperture=None, tolerance=None, draw_error=None):
@@ -476,7 +479,7 @@ class Heightfield(Surface):
                 keep = ((torch.sign(fa) != torch.sign(fb)) | (fb == 0)).nonzero().squeeze(1)
                 if keep.numel():
                     roots, info["newton"] = bracketed_newton(slope, *(_take(v, keep) for v in (oo, dd, a, b, fa, fb)),
-                                                             scale=self._terms())
+                                                             ulps=self.newton_ulps, scale=self._terms())
                     rows = _take(rows, keep)
                     t = roots if rows.numel() == t.numel() else t.index_put((rows,), roots)
                     found = found.index_fill(0, rows, True)
@@ -537,7 +540,7 @@ class Heightfield(Surface):
         again = (t_lo <= t_hi).nonzero().squeeze(1)
         t, found = torch.zeros_like(t_lo), torch.zeros_like(t_lo, dtype=torch.bool)
         if self.search == "lipschitz":
-            t, found, more = nearest_root(value, slope, o, d, t_lo, t_hi, lipschitz, tolerance, sign, max_steps=SPHERE_STEPS,
+            t, found, more = nearest_root(value, slope, o, d, t_lo, t_hi, lipschitz, tolerance, sign, ulps=self.newton_ulps, max_steps=SPHERE_STEPS,
                                           scale=self._terms())
             again = more.pop("unresolved_rows")
             info.update(more)
@@ -549,7 +552,7 @@ class Heightfield(Surface):
         dd = d[again]
         bound = kxx * dd[:, 0] * dd[:, 0] + 2.0 * kxy * (dd[:, 0] * dd[:, 1]).abs() + kyy * dd[:, 1] * dd[:, 1]
         roots, hit, steps, newton = curved_march(slope, o[again], dd, t_lo[again], t_hi[again], bound, tolerance,
-                                                 None if sign is None else sign[again], scale=self._terms())
+                                                 None if sign is None else sign[again], scale=self._terms(), ulps=self.newton_ulps)
         t, found = t.index_put((again,), roots), found.index_put((again,), hit)
         info.update(curved=int(again.numel()), curved_steps=steps, newton=max(info["newton"], newton))
         return t, found, info

@@ -252,7 +252,7 @@ def nearest_root(value, slope, o, d, t_lo, t_hi, lipschitz, tolerance, sign=None
         return t_out, found, info
 
 
-def curved_march(slope, o, d, t_lo, t_hi, curvature, tolerance, sign=None, max_steps=4096, scale=0.0):
+def curved_march(slope, o, d, t_lo, t_hi, curvature, tolerance, sign=None, max_steps=4096, scale=0.0, ulps=4.0):
     """The nearest root of F in `[t_lo, t_hi]` along rays `[k]` given a bound on |d2F/dt2|
     (`curvature` `[k]`; see the module notes): each step is the distance within which F
     cannot reach 0 by the quadratic bound |F(t + s)| >= |F| - |F'| s - curvature s^2 / 2,
@@ -301,7 +301,7 @@ def curved_march(slope, o, d, t_lo, t_hi, curvature, tolerance, sign=None, max_s
                 rows, t, end, K, oo, dd, f, fp, s0 = (x[keep] for x in (rows, t_new, end, K, oo, dd, f_new, fp_new, s0))
             else:
                 t, f, fp = t_new, f_new, fp_new
-        t_out, newton = _refine(slope, o, d, found, lo_out, hi_out, f_lo_out, f_hi_out, sign, 4.0, 40, scale)
+        t_out, newton = _refine(slope, o, d, found, lo_out, hi_out, f_lo_out, f_hi_out, sign, ulps, 40, scale)
         return t_out, found, steps, newton
 
 
