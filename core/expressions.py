@@ -21,6 +21,8 @@ import operator
 
 import torch
 
+from . import kernels
+
 UNARY = {"sin": torch.sin, "cos": torch.cos, "tan": torch.tan, "exp": torch.exp,
          "log": torch.log, "sqrt": torch.sqrt, "abs": torch.abs}
 FOLDED = {"min": torch.minimum, "max": torch.maximum}
@@ -223,7 +225,7 @@ class Expression:
         device = largest.device if largest is not None else torch.device("cpu")
         values = _Values({k: v if isinstance(v, torch.Tensor) else torch.as_tensor(v, dtype=dtype, device=device)
                           for k, v in values.items()}, dtype, device)
-        shape = torch.broadcast_shapes(*(v.shape for v in values.values()))
+        shape = kernels.broadcast_shape(*(v.shape for v in values.values()))
         result = values.constant(self._constant) if self._function is None else self._function(values)
         if result.shape != shape:
             result = torch.zeros(shape, dtype=result.dtype, device=result.device) + result

@@ -288,7 +288,7 @@ def _ms(x):
     return f"{x * 1e3:.4g} ms" if x >= 1e-3 else f"{x * 1e6:.4g} us"
 
 
-def report(quick=False, mesh=True, sag=True):
+def report(quick=False, mesh=True, sag=True, surfaces=True):
     """Run every section and return the Markdown text."""
     torch.manual_seed(0)
     parts = [f"## Error against run time ({'quick' if quick else 'full'} run, torch {torch.__version__}, "
@@ -324,6 +324,16 @@ def report(quick=False, mesh=True, sag=True):
                      "(rays within 15 deg of the axis)\n")
         parts.append(_table(["surface", "method", "tolerance", "iterations", "dtype", "rays", "time", "ns / ray", "worst error",
                              "error measure"], bench_sag.rows(quick=quick),
+                            ["surface", "method", "tolerance", "iterations", "dtype", "rays", "time_s", "ns_per_ray",
+                             "worst_error", "note"],
+                            [str, str, str, str, str, lambda x: f"{x:,}", _ms, lambda x: f"{x:.1f}", _e, str]))
+    if surfaces:
+        from . import bench_surfaces
+
+        parts.append("\n### Implicit, parametric and height-field surfaces: `intersect` (rays within 30 deg of each "
+                     "surface's axis; iterations: search steps + Newton steps)\n")
+        parts.append(_table(["surface", "method", "tolerance", "iterations", "dtype", "rays", "time", "ns / ray", "worst error",
+                             "error measure"], bench_surfaces.rows(quick=quick),
                             ["surface", "method", "tolerance", "iterations", "dtype", "rays", "time_s", "ns_per_ray",
                              "worst_error", "note"],
                             [str, str, str, str, str, lambda x: f"{x:,}", _ms, lambda x: f"{x:.1f}", _e, str]))

@@ -183,7 +183,8 @@ def heightfield_case(count, g):
 
 CASES = (("implicit torus R = 2, r = 0.5", "sphere tracing + Newton", torus_case),
          ("parametric saddle z = 0.3 (u^2 - v^2)", "tessellation search + Newton on (t, u, v)", saddle_case),
-         ("height field 64 x 64, B-spline", "sphere tracing (exact bound) + Newton", heightfield_case))
+         ("height field 64 x 64, B-spline", "slab and exact slope bound (a ray steeper than every slope is bracketed at once), "
+          "else the curvature-bound march; + Newton", heightfield_case))
 
 
 def _error(t, reference):
