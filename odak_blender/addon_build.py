@@ -29,6 +29,7 @@ VENDORED = ("core", "odak_blender")
 MANIFEST = "blender_manifest.toml"
 ZIP_TIME = (2024, 1, 1, 0, 0, 0)
 TORCH = "torch==2.13.0"
+SKIMAGE = "scikit-image>=0.22"
 
 
 class BuildError(RuntimeError):
@@ -300,8 +301,8 @@ def site_packages(env, version=None, windows=None):
 
 
 def torch_env(env, python=None, torch=TORCH, index_url=None, run=subprocess.run):
-    """Make a virtual environment `env` with `torch` for Blender's Python and return its
-    site-packages folder. python: an interpreter of Blender's Python version (default this one)."""
+    """Make a virtual environment `env` with `torch` (and scikit-image, for drawing implicit
+    surfaces) for Blender's Python and return its site-packages folder. python: an interpreter of Blender's Python version (default this one)."""
     python = python or sys.executable
     probe = run([python, "-c", "import sys; print(f'{sys.version_info[0]}.{sys.version_info[1]}')"],
                 capture_output=True, text=True, check=True)
@@ -311,6 +312,8 @@ def torch_env(env, python=None, torch=TORCH, index_url=None, run=subprocess.run)
     pip = pathlib.Path(env) / ("Scripts" if windows else "bin") / ("python.exe" if windows else "python")
     command = [str(pip), "-m", "pip", "install", torch] + (["--index-url", index_url] if index_url else [])
     run(command, check=True)
+    # scikit-image draws implicit surfaces (marching cubes); numpy stays below 2, as Blender's own
+    run([str(pip), "-m", "pip", "install", SKIMAGE, "numpy<2"], check=True)
     return site_packages(env, version, windows)
 
 
@@ -323,6 +326,7 @@ Install in Blender {blender} or later:
   2. torch for Blender's Python (Blender 4.2 to 5.0: Python 3.11):
        python3.11 -m venv ~/odak-torch
        ~/odak-torch/bin/pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
+       ~/odak-torch/bin/pip install "scikit-image>=0.22" "numpy<2"   (draws implicit surfaces)
      (or `python -m odak_blender addon build --torch-env ~/odak-torch`; a CUDA build works too)
   3. Edit > Preferences > Add-ons > Odak > torch site-packages:
        ~/odak-torch/lib/python3.11/site-packages   (Windows: odak-torch\\Lib\\site-packages)

@@ -123,4 +123,5 @@ def test_torch_env_makes_a_venv_and_names_its_site_packages(tmp_path):
     assert commands[2][1:] == ["-m", "pip", "install", "torch==2.13.0", "--index-url",
                                "https://download.pytorch.org/whl/cpu"]
     assert commands[2][0] == str(env / "bin" / "python") and folder == env / "lib" / "python3.11" / "site-packages"
+    assert commands[3] == [str(env / "bin" / "python"), "-m", "pip", "install", "scikit-image>=0.22", "numpy<2"]
     assert str(addon_build.site_packages("C:\\odak-torch", "3.11", windows=True)) == "C:\\odak-torch\\Lib\\site-packages"

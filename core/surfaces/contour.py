@@ -182,7 +182,11 @@ def _counts(lo, hi, cells):
 
 def _marching_cubes(values, h, origin):
     """Vertices `[V, 3]` (float64, scene units) and faces `[F, 3]` (int64) of F = 0."""
-    from skimage.measure import marching_cubes
+    try:
+        from skimage.measure import marching_cubes
+    except ImportError:
+        raise ImportError("drawing an implicit surface needs scikit-image (pip install 'scikit-image>=0.22' 'numpy<2'; "
+                          "inside Blender: into the add-on's torch site-packages)") from None
 
     vertices, faces, _, _ = marching_cubes(values, level=0.0, spacing=(h, h, h), allow_degenerate=True)
     vertices = torch.as_tensor(vertices, dtype=torch.float64, device=origin.device) + origin

@@ -201,7 +201,7 @@ class Implicit(Surface):
     def residual(self, points, index=None):
         """|F| / |grad F|: the first-order distance of points from the surface."""
         f, g = self.gradient(points.detach())
-        return f.abs() / g.norm(dim=-1).clamp(min=torch.finfo(f.dtype).tiny)
+        return f.detach().abs() / g.norm(dim=-1).clamp(min=torch.finfo(f.dtype).tiny)
 
     def bounds(self):
         return self.lo, self.hi
