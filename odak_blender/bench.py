@@ -288,6 +288,13 @@ def _ms(x):
     return f"{x * 1e3:.4g} ms" if x >= 1e-3 else f"{x * 1e6:.4g} us"
 
 
+def surface_table(rows):
+    """The Markdown table of the iterative surfaces' rows (bench_sag, bench_surfaces)."""
+    keys = ["surface", "method", "tolerance", "iterations", "dtype", "rays", "time_s", "ns_per_ray", "worst_error", "note"]
+    return _table(["surface", "method", "tolerance", "iterations", "dtype", "rays", "time", "ns / ray", "worst error",
+                   "error measure"], rows, keys, [str, str, str, str, str, lambda x: f"{x:,}", _ms, lambda x: f"{x:.1f}", _e, str])
+
+
 def report(quick=False, mesh=True, sag=True, surfaces=True):
     """Run every section and return the Markdown text."""
     torch.manual_seed(0)
@@ -322,20 +329,12 @@ def report(quick=False, mesh=True, sag=True, surfaces=True):
 
         parts.append(f"\n### Sag surfaces: `Sag.intersect` behind a circular aperture of radius {bench_sag.APERTURE:g} "
                      "(rays within 15 deg of the axis)\n")
-        parts.append(_table(["surface", "method", "tolerance", "iterations", "dtype", "rays", "time", "ns / ray", "worst error",
-                             "error measure"], bench_sag.rows(quick=quick),
-                            ["surface", "method", "tolerance", "iterations", "dtype", "rays", "time_s", "ns_per_ray",
-                             "worst_error", "note"],
-                            [str, str, str, str, str, lambda x: f"{x:,}", _ms, lambda x: f"{x:.1f}", _e, str]))
+        parts.append(surface_table(bench_sag.rows(quick=quick)))
     if surfaces:
         from . import bench_surfaces
 
         parts.append("\n### Implicit, parametric and height-field surfaces: `intersect` (rays within 30 deg of each "
                      "surface's axis; iterations: search steps + Newton steps)\n")
-        parts.append(_table(["surface", "method", "tolerance", "iterations", "dtype", "rays", "time", "ns / ray", "worst error",
-                             "error measure"], bench_surfaces.rows(quick=quick),
-                            ["surface", "method", "tolerance", "iterations", "dtype", "rays", "time_s", "ns_per_ray",
-                             "worst_error", "note"],
-                            [str, str, str, str, str, lambda x: f"{x:,}", _ms, lambda x: f"{x:.1f}", _e, str]))
+        parts.append(surface_table(bench_surfaces.rows(quick=quick)))
     parts.append("\nErrors are against an independent extended-precision (np.longdouble) reference on the same inputs.")
     return "\n".join(parts) + "\n"

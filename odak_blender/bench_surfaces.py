@@ -27,6 +27,7 @@ import torch
 from core import Rays
 
 from .bench import best_times
+from .bench_sag import _error
 
 LD = np.longdouble
 TOLERANCES = (1e9, 1e6, 1e4, 1e2, 4.0)
@@ -185,15 +186,6 @@ CASES = (("implicit torus R = 2, r = 0.5", "sphere tracing + Newton", torus_case
          ("parametric saddle z = 0.3 (u^2 - v^2)", "tessellation search + Newton on (t, u, v)", saddle_case),
          ("height field 64 x 64, B-spline", "slab and exact slope bound (a ray steeper than every slope is bracketed at once), "
           "else the curvature-bound march; + Newton", heightfield_case))
-
-
-def _error(t, reference):
-    t = t.detach().cpu().numpy().astype(LD)
-    both = np.isfinite(reference) & np.isfinite(t)
-    differ = int((np.isfinite(reference) != np.isfinite(t)).sum())
-    if not both.any():
-        return 0.0, differ
-    return float(np.max(np.abs(t[both] - reference[both]) / np.maximum(np.abs(reference[both]), 1))), differ
 
 
 def _iterations(surface):
