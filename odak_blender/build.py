@@ -34,7 +34,9 @@ def build_scene(scene, result=None, resolution=None, ray_radius=None, detail=Non
     drawn = {}
     for element in scene.elements:
         objects = blender.add_element(element, detail=detail)
-        drawn[_unique(drawn, element.name)] = drawn_figures(objects)
+        figures = drawn_figures(objects)
+        figures["bound"] = getattr(getattr(element, "surface", None), "draw_error", None)  # the stated bound, if any
+        drawn[_unique(drawn, element.name)] = figures
         counts["objects"] += len(objects)
         counts["elements"] += 1
     _last["drawn"] = drawn
@@ -84,7 +86,8 @@ def _unique(found, name):
 
 
 def last_drawn():
-    """`{element name: drawn_figures(...)}` of the latest `build_scene` ({} before any)."""
+    """`{element name: drawn_figures(...) and 'bound'}` of the latest `build_scene` ({} before
+    any); `bound` is the surface's stated `draw_error` (None for the surfaces drawn exactly)."""
     return dict(_last.get("drawn", {}))
 
 

@@ -58,7 +58,10 @@ def test_freeform_scene_renders_and_reports_its_drawn_surfaces(tmp_path):
     torus = scene.elements[0].surface
     bound = 1e-3 * float((torus.hi - torus.lo).norm())  # the implicit surface's default draw_error
     assert 0 < drawn["glass torus"]["max_distance"] <= bound
-    assert drawn["freeform mirror"]["max_distance"] is not None
+    assert drawn["glass torus"]["bound"] == bound
+    mirror = drawn["freeform mirror"]
+    assert mirror["bound"] is not None and 0 < mirror["max_distance"] <= mirror["bound"]
+    assert drawn["table"]["max_distance"] is None and drawn["table"]["bound"] is None
     # Blender's own data, read back from the saved file
     code = ("import bpy, json; bpy.ops.wm.open_mainfile(filepath=%r); "
             "print('COUNTS ' + json.dumps({o.name: [len(o.data.vertices), o.get('odak_drawn_error')] "
