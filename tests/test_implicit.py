@@ -309,3 +309,16 @@ def test_an_estimate_that_is_no_bound_is_caught_and_raised():
     assert float((hit.point[hit.mask].norm(dim=-1) - 1.0).abs().max()) < 1e-12
     estimated = Implicit(sphere_field, [[-1.2, -1.2, -1.2], [1.2, 1.2, 1.2]], {"c": c, "r": 1.0})
     assert estimated.lipschitz_bound() >= 2 * 1.2 * math.sqrt(3) * 0.99  # |grad F| = 2|p| <= 2 sqrt(3) 1.2 on the box
+
+
+def test_named_surfaces_pickle_with_their_fields():
+    """A scene is sharded over processes by pickling it: the named surfaces' fields go with them."""
+    import pickle
+
+    o, d = torus_cases()
+    for surface in (torus(R_MAJOR, R_MINOR, axis=(0.1, 0.0, 1.0)), superellipsoid((2.0, 2.0, 0.5), (0.5, 1.0)),
+                    gyroid(2.0, 0.3, [[-2.0, -2.0, -0.5], [2.0, 2.0, 0.5]])):
+        copy = pickle.loads(pickle.dumps(surface))
+        a, b = surface.intersect(Rays(o, d)), copy.intersect(Rays(o, d))
+        assert torch.equal(a.mask, b.mask) and torch.equal(a.t, b.t)
+        assert int(a.mask.sum()) > 0

@@ -231,6 +231,40 @@ class Implicit(Surface):
 
 
 # --------------------------------------------------------------------- named surfaces
+# Their fields are small classes rather than closures, so that a surface pickles (a scene
+# sharded over processes) with its field.
+class _Torus:
+    def __init__(self, center, frame, text):
+        self.center, self.frame, self.text = center, frame, text
+
+    def __call__(self, p, R, r):
+        q = (p - self.center.to(p.dtype)) @ self.frame.to(p.dtype)
+        rho = torch.sqrt(q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1])
+        return (rho - R) ** 2 + q[:, 2] * q[:, 2] - r * r
+
+
+class _Superellipsoid:
+    def __init__(self, center, e1, e2, text):
+        self.center, self.e1, self.e2, self.text = center, e1, e2, text
+
+    def __call__(self, p, radii):
+        q = ((p - self.center.to(p.dtype)) / radii.to(p.dtype)).abs()
+        xy = q[:, 0] ** (2.0 / self.e2) + q[:, 1] ** (2.0 / self.e2)
+        return xy ** (self.e2 / self.e1) + q[:, 2] ** (2.0 / self.e1) - 1.0
+
+
+class _Gyroid:
+    def __init__(self, lo, hi, text):
+        self.lo, self.hi, self.text = lo, hi, text
+
+    def __call__(self, p, period, thickness):
+        w = (2.0 * math.pi) / period
+        x, y, z = (w * p[:, i] for i in range(3))
+        g = torch.sin(x) * torch.cos(y) + torch.sin(y) * torch.cos(z) + torch.sin(z) * torch.cos(x)
+        outside = torch.maximum(self.lo.to(p.dtype) - p, p - self.hi.to(p.dtype)).amax(-1)  # > 0 outside the box
+        return torch.maximum(g.abs() - thickness, w * outside)
+
+
 def _frame(center, axis, like=None):
     center = _checks.points(_checks.geometry(center, "center"), "center", like=like)[0]
     axis = _checks.points(axis, "axis", like=center)[0]
@@ -260,10 +294,7 @@ def torus(major_radius, minor_radius, center=(0.0, 0.0, 0.0), axis=(0.0, 0.0, 1.
         raise ValueError(f"minor_radius: expected a number below major_radius = {Rf:g}, got {rf:g}")
     center, frame = _frame(center, axis)
 
-    def F(p, R, r):
-        q = (p - center.to(p.dtype)) @ frame.to(p.dtype)
-        rho = torch.sqrt(q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1])
-        return (rho - R) ** 2 + q[:, 2] * q[:, 2] - r * r
+    F = _Torus(center, frame, f"torus(R={Rf:g}, r={rf:g})")
 
     reach = Rf + rf
     corner = frame.abs() @ torch.tensor([reach, reach, rf], dtype=frame.dtype)
@@ -274,7 +305,6 @@ def torus(major_radius, minor_radius, center=(0.0, 0.0, 0.0), axis=(0.0, 0.0, 1.
     local = (corners - center) @ frame
     rho, height = float(local[:, :2].norm(dim=-1).max()), float(local[:, 2].abs().max())
     options.setdefault("lipschitz", 2.0 * math.hypot(max(rho - Rf, Rf), height) * 1.01)
-    F.text = f"torus(R={Rf:g}, r={rf:g})"
     return Implicit(F, box, {"R": major_radius, "r": minor_radius}, **options)
 
 
@@ -292,13 +322,8 @@ def superellipsoid(radii=(1.0, 1.0, 1.0), exponents=(1.0, 1.0), center=(0.0, 0.0
     e1, e2 = exps
     center = _checks.points(_checks.geometry(center, "center"), "center")[0]
 
-    def F(p, radii):
-        q = ((p - center.to(p.dtype)) / radii.to(p.dtype)).abs()
-        xy = q[:, 0] ** (2.0 / e2) + q[:, 1] ** (2.0 / e2)
-        return xy ** (e2 / e1) + q[:, 2] ** (2.0 / e1) - 1.0
-
+    F = _Superellipsoid(center, e1, e2, f"superellipsoid(radii={radii.detach().tolist()}, exponents={exps})")
     reach = radii.detach().double() * 1.05
-    F.text = f"superellipsoid(radii={radii.detach().tolist()}, exponents={exps})"
     return Implicit(F, torch.stack((center.double() - reach, center.double() + reach)), {"radii": radii}, **options)
 
 
@@ -319,17 +344,10 @@ def gyroid(period, thickness, bounds, **options):
     lo, hi = box[0], box[1]
     k = 2.0 * math.pi / pf
 
-    def F(p, period, thickness):
-        w = (2.0 * math.pi) / period
-        x, y, z = (w * p[:, i] for i in range(3))
-        g = torch.sin(x) * torch.cos(y) + torch.sin(y) * torch.cos(z) + torch.sin(z) * torch.cos(x)
-        outside = torch.maximum(lo.to(p.dtype) - p, p - hi.to(p.dtype)).amax(-1)  # > 0 outside the box
-        return torch.maximum(g.abs() - thickness, w * outside)
-
+    F = _Gyroid(lo, hi, f"gyroid(period={pf:g}, thickness={tf:g})")
     pad = 0.02 * (hi - lo)
     # Each partial derivative of G is at most 2 k, so |grad G| <= 2 sqrt(3) k; the box term's is k.
     options.setdefault("lipschitz", 2.0 * math.sqrt(3.0) * k * 1.01)
-    F.text = f"gyroid(period={pf:g}, thickness={tf:g})"
     return Implicit(F, torch.stack((lo - pad, hi + pad)), {"period": period, "thickness": thickness}, **options)
 
 
