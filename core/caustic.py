@@ -1,0 +1,342 @@
+"""Caustic design: a glass slab whose height-field exit face makes a collimated beam draw a
+target image on a receiver (issue 12, "a lens whose light draws a picture").
+
+Geometry (all lengths in mm). A collimated beam of unit power travels along +z, filling
+the `size` x `size` square of the slab's flat entry face (local z = -thickness, normal
+incidence: no refraction there). The exit face is a `core.surfaces.heightfield.Heightfield`
+(a C2 bicubic B-spline of `grid` x `grid` control heights over the same square, the top of
+the slab; the lowest node of its control net, extended as the spline extends it, at
+z = 0). The receiver is a `core.detector.Detector` at z = `distance`, normal +z, up +y,
+`receiver` mm square (the lens's size by default), with the target's resolution; its
+image's row 0 is the +y edge, columns run along +x, as the target's. Rays that the face
+sends beyond the receiver are lost (counted in the trace's `escaped_rays`).
+
+Method, in two stages (after Schwartzburg, Testuz, Tagliasacchi and Pauly, "High-contrast
+computational caustic design", SIGGRAPH 2014: an optimal-transport map first, then a
+refinement of the surface against the simulated light):
+
+1. `transport_heights`: a transport map T from the uniform beam to the target density is
+   found by sliced matching of particles (the "iterative distribution transfer" of Pitie,
+   Kokaram and Dahyot 2005, Bonneel et al.'s sliced Wasserstein flow): uniform source
+   particles are moved, along random pairs of orthogonal directions, by the 1-D optimal
+   transport (sorted order to sorted order) between their projections and those of
+   samples of the target. The moved particles give T(x) on a fine grid. For small angles a
+   ray leaving the face with slope grad h is turned by (n - 1) grad h, so the exit face
+   must have grad h(x) = (T(x) - x) / (distance (n - 1)); that gradient field is integrated
+   to heights by a least-squares Poisson solve (Neumann boundary, solved exactly in the
+   eigenbasis of the 1-D path Laplacians, i.e. the DCT-II), which also removes the map's
+   curl (sliced matching is not exactly a gradient map; the least-squares projection gives
+   the nearest one). This handles targets with black regions, which a linearised
+   Monge-Ampere (Poisson on the density difference) does not, and costs about a second.
+   The control heights are set to the integrated heights at the nodes (the B-spline
+   smooths them slightly; stage 2 corrects what remains).
+2. Adam on the control heights through the real refracting trace (`core.tracer.trace`
+   with gradients, Snell's law at the exact spline normals, no small-angle assumption):
+   at each step fresh stratified, jittered rays over the aperture; loss = the mean
+   squared difference between the Gaussian-blurred simulated image and the blurred
+   target, both in units of their mean pixel value, plus `smoothness` times the mean
+   square of the heights' second differences scaled to the dimensionless map Jacobian
+   distance (n - 1) h'' (so the weight does not depend on the size or the distance).
+
+`init="flat"` skips stage 1 (Adam from a flat face, which for most targets ends in a poor
+local minimum: rays must move tens of pixels, far beyond where the image's gradient reaches).
+"""
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+import torch
+
+from .detector import Detector
+from .elements import Element
+from .materials import glass as glass_named
+from .ray import Rays
+from .scene import Scene, trace
+from .surfaces.heightfield import Heightfield, extend
+
+D_LINE = 587.5618  # nm, the helium d line: the design wavelength
+SLICED_ITERATIONS = 300  # pairs of orthogonal directions in the sliced matching
+BLUR_SIGMA = 0.7  # pixels, the loss's Gaussian blur
+
+
+@dataclass
+class Design:
+    """The result of `design`.
+
+    heights: `[grid, grid]` control heights (mm, detached). surface: the `Heightfield`
+    (a slab) built from them. scene: the scene (lens and receiver) to trace with
+    `design_rays`. losses: the loss of every Adam step. image: `[H, W]` the receiver's
+    image on an independent trace with fresh rays (power; sums to the detected power).
+    initial_image: the same for the stage-1 (transport) heights. target: the target
+    normalised to unit power. seconds: the total time; stats: the final trace's stats.
+    """
+
+    heights: torch.Tensor
+    surface: Heightfield
+    scene: Scene
+    losses: list
+    image: torch.Tensor
+    initial_image: Optional[torch.Tensor]
+    target: torch.Tensor
+    seconds: float
+    stats: dict = field(default_factory=dict)
+    wavelength: float = D_LINE
+
+
+def _target(target, dtype):
+    t = torch.as_tensor(np.asarray(target.detach().cpu() if isinstance(target, torch.Tensor) else target), dtype=dtype)
+    if t.ndim != 2 or t.shape[0] < 2 or t.shape[1] < 2:
+        raise ValueError(f"target: expected an [H, W] image (H, W >= 2), got shape {tuple(t.shape)}")
+    if not bool(torch.isfinite(t).all()) or bool((t < 0).any()):
+        raise ValueError("target: expected finite values >= 0")
+    total = float(t.sum())
+    if not total > 0:
+        raise ValueError("target: expected some positive value (the image is black)")
+    return t / total
+
+
+def design_rays(m, size, thickness, dtype=torch.float64, device="cpu", generator=None, wavelength=D_LINE):
+    """About `m` rays of the beam (k x k with k = ceil(sqrt(m))), one jittered in each cell of
+    a k x k grid over the `size` square (stratified sampling), starting 1 mm before the
+    entry face (z = -thickness - 1), direction +z, each of power 1 / k^2 (the beam's power
+    is 1), carrying `wavelength` (nm)."""
+    k = max(int(math.ceil(math.sqrt(m))), 1)
+    cells = torch.arange(k, dtype=dtype, device=device)
+    # the jitter is drawn on the CPU (where the generator lives), then moved
+    u = torch.rand((k, k), generator=generator, dtype=dtype).to(device)
+    v = torch.rand((k, k), generator=generator, dtype=dtype).to(device)
+    x = ((cells.view(1, k) + u) / k - 0.5) * size
+    y = ((cells.view(k, 1) + v) / k - 0.5) * size
+    n = k * k
+    z = torch.full((n,), -thickness - 1.0, dtype=dtype, device=device)
+    origin = torch.stack((x.reshape(-1), y.reshape(-1), z), 1)
+    direction = torch.zeros((n, 3), dtype=dtype, device=device)
+    direction[:, 2] = 1.0
+    return Rays(origin, direction, wavelength=torch.full((n,), float(wavelength), dtype=dtype, device=device),
+                power=torch.full((n,), 1.0 / n, dtype=dtype, device=device))
+
+
+def _sample_target(target, receiver, count, generator):
+    """`count` points `[count, 2]` (x, y in mm) distributed as the target's density: pixels
+    by stratified inverse-CDF sampling in raster order, a uniform jitter inside each pixel."""
+    H, W = target.shape
+    cdf = torch.cumsum(target.reshape(-1), 0)
+    cdf = cdf / cdf[-1]
+    u = (torch.arange(count, dtype=cdf.dtype) + torch.rand(count, generator=generator, dtype=cdf.dtype)) / count
+    pixel = torch.searchsorted(cdf, u.clamp(max=float(cdf[-1]) * (1 - 1e-15))).clamp(max=H * W - 1)
+    r, c = pixel // W, pixel % W
+    jx = torch.rand(count, generator=generator, dtype=cdf.dtype)
+    jy = torch.rand(count, generator=generator, dtype=cdf.dtype)
+    x = ((c + jx) / W - 0.5) * receiver
+    y = (0.5 - (r + jy) / H) * receiver
+    return torch.stack((x, y), 1)
+
+
+def sliced_transport(source, target_points, iterations=SLICED_ITERATIONS, generator=None):
+    """Move `source` particles `[N, 2]` onto the distribution of `target_points` `[N, 2]` by
+    sliced matching: per iteration a random pair of orthogonal directions, along each the
+    particles move by the 1-D optimal transport of their projections (the k-th smallest to
+    the k-th smallest target projection). Returns the moved particles `[N, 2]`."""
+    x = source.clone()
+    for _ in range(iterations):
+        a = float(torch.rand((), generator=generator, dtype=torch.float64)) * math.pi
+        for theta in (a, a + math.pi / 2):
+            e = torch.tensor((math.cos(theta), math.sin(theta)), dtype=x.dtype)
+            px, py = x @ e, target_points @ e
+            order = torch.argsort(px)
+            move = torch.empty_like(px)
+            move[order] = torch.sort(py).values - px[order]
+            x = x + move.unsqueeze(1) * e
+    return x
+
+
+def _path_laplacian_basis(n, dtype):
+    """Eigenvalues and eigenvectors of D^T D for the forward difference D `[n - 1, n]` (the
+    Neumann path Laplacian; its eigenvectors are the DCT-II's)."""
+    D = torch.zeros((n - 1, n), dtype=dtype)
+    idx = torch.arange(n - 1)
+    D[idx, idx] = -1.0
+    D[idx, idx + 1] = 1.0
+    lam, Q = torch.linalg.eigh(D.T @ D)
+    return D, lam.clamp(min=0.0), Q
+
+
+def integrate_gradient(gx, gy, spacing):
+    """Heights `[ny, nx]` (mean zero) whose forward differences best match, in least squares,
+    the gradient `(gx, gy)` `[ny, nx]` sampled at the nodes (averaged to the edges between
+    nodes) with node `spacing = (sx, sy)`; y is the first (row) axis, rising with the index.
+    Solved exactly in the eigenbasis of the path Laplacians (Neumann boundary)."""
+    ny, nx = gx.shape
+    sx, sy = spacing
+    Dx, lx, Qx = _path_laplacian_basis(nx, gx.dtype)
+    Dy, ly, Qy = _path_laplacian_basis(ny, gx.dtype)
+    ex = 0.5 * (gx[:, 1:] + gx[:, :-1]) * sx  # wanted h[:, i + 1] - h[:, i]
+    ey = 0.5 * (gy[1:] + gy[:-1]) * sy
+    rhs = ex @ Dx + Dy.T @ ey  # D^T e along each axis
+    # minimise |h Dx^T - ex|^2 + |Dy h - ey|^2: (Dy^T Dy) h + h (Dx^T Dx) = rhs
+    r = Qy.T @ rhs @ Qx
+    den = ly.view(-1, 1) + lx.view(1, -1)
+    den[0, 0] = 1.0
+    h = r / den
+    h[0, 0] = 0.0
+    return Qy @ h @ Qx.T
+
+
+def transport_heights(target, size, distance, grid, index, receiver=None, particles=None, generator=None,
+                      iterations=SLICED_ITERATIONS):
+    """Stage 1 (module notes): control heights `[grid, grid]` (float64) of an exit
+    face that sends the uniform beam over the `size` square to the target's density (`target`
+    `[H, W]`, unit sum) on a `receiver` square (default `size`) `distance` beyond, for glass
+    of index `index`, in the small-angle approximation. Also returns the map's source and
+    image particles. The heights are shifted so that the extended control net's lowest node is at 0."""
+    receiver = size if receiver is None else receiver
+    target = target.to(torch.float64)
+    k = particles or max(4 * grid, 2 * max(target.shape))
+    c = ((torch.arange(k, dtype=torch.float64) + 0.5) / k - 0.5) * size
+    X = torch.stack(torch.meshgrid(c, c, indexing="xy"), -1).reshape(-1, 2)  # row j: y = c[j]
+    Y = _sample_target(target, receiver, X.shape[0], generator)
+    TX = sliced_transport(X, Y, iterations, generator)
+    slope = ((TX - X) / (distance * (index - 1.0))).reshape(k, k, 2).permute(2, 0, 1)  # [2, k (y), k (x)]
+    # The slopes at the control nodes (x_i = -w/2 + i w / (grid - 1)), bilinear on the fine grid.
+    nodes = torch.linspace(-1.0, 1.0, grid, dtype=torch.float64)
+    gy_, gx_ = torch.meshgrid(nodes, nodes, indexing="ij")
+    where = torch.stack((gx_, gy_), -1).unsqueeze(0)  # grid_sample's (x, y); y = -1 is row 0 = the -y edge here
+    at_nodes = torch.nn.functional.grid_sample(slope.unsqueeze(0), where, mode="bilinear", padding_mode="border",
+                                               align_corners=False)[0]
+    spacing = size / (grid - 1)
+    h = integrate_gradient(at_nodes[0], at_nodes[1], (spacing, spacing))
+    return h - extend(h).min(), X, TX
+
+
+def _gaussian_blur(image, sigma=BLUR_SIGMA):
+    """A separable Gaussian blur of `[H, W]` (radius 3 sigma, zero outside), differentiable."""
+    if sigma <= 0:
+        return image
+    r = max(int(math.ceil(3 * sigma)), 1)
+    x = torch.arange(-r, r + 1, dtype=image.dtype, device=image.device)
+    k = torch.exp(-0.5 * (x / sigma) ** 2)
+    k = k / k.sum()
+    im = image.unsqueeze(0).unsqueeze(0)
+    im = torch.nn.functional.conv2d(im, k.view(1, 1, 1, -1), padding=(0, r))
+    im = torch.nn.functional.conv2d(im, k.view(1, 1, -1, 1), padding=(r, 0))
+    return im[0, 0]
+
+
+def make_scene(heights, size, distance, thickness, material, resolution, receiver=None):
+    """The lens (`Element('caustic', Heightfield slab, 'refract', material)`) and the receiver
+    (`Detector` at z = distance, normal +z, `receiver` square, `resolution = (W, H)`)."""
+    receiver = size if receiver is None else receiver
+    surface = Heightfield(heights, float(size), thickness=float(thickness))
+    detector = Detector((0.0, 0.0, float(distance)), (0.0, 0.0, 1.0), (float(receiver), float(receiver)), resolution)
+    return surface, Scene([], [Element("caustic", surface, "refract", material)], detector=detector)
+
+
+def design(target, size=50.0, distance=300.0, grid=64, glass="N-BK7", thickness=5.0, rays=200_000, steps=200,
+           lr=2e-3, smoothness=1e-4, seed=0, init="transport", progress=None, dtype=torch.float64, receiver=None,
+           blur=BLUR_SIGMA, wavelength=D_LINE, final_rays=None, device="cpu"):
+    """Design a caustic slab whose exit face draws `target` (module notes for geometry and method).
+
+    target: `[H, W]` luminance >= 0 (tensor or array; row 0 the +y edge), normalised to the
+    beam's unit power. size: the lens's (and beam's) square side, mm. distance: exit face
+    to receiver, mm. grid: control heights per side. glass: a glass name (core.materials)
+    or a material. thickness: the slab's thinnest, mm (the entry face lies
+    `thickness` below the lowest control height, which is kept at z = 0). rays: rays per
+    step (stratified, jittered, fresh each step). steps: Adam steps (0: stage 1 only).
+    lr: Adam's step (mm). smoothness: weight of the curvature term. seed: the random seed.
+    init: "transport" (stage 1) or "flat". progress(step, steps, loss): called after each
+    step. dtype: the trace's dtype. receiver: the receiver's side (default `size`). blur:
+    the loss's Gaussian sigma in pixels. wavelength: the design wavelength, nm.
+    final_rays: rays of the independent final trace (default `rays`). device: where the
+    traces run (stage 1 runs on the CPU).
+    Returns a `Design`.
+    """
+    clock = time.perf_counter()
+    if init not in ("transport", "flat"):
+        raise ValueError(f"init: expected 'transport' or 'flat', got {init!r}")
+    if isinstance(grid, bool) or not isinstance(grid, int) or grid < 4:
+        raise ValueError(f"grid: expected an integer >= 4, got {grid!r}")
+    for name, value in (("size", size), ("distance", distance), ("thickness", thickness)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+            raise ValueError(f"{name}: expected a number > 0, got {value!r}")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+        raise ValueError(f"steps: expected an integer >= 0, got {steps!r}")
+    material = glass_named(glass) if isinstance(glass, str) else glass
+    index = float(material.index(wavelength)) if hasattr(material, "index") else float(material)
+    target = _target(target, dtype).to(device)
+    H, W = target.shape
+    receiver = float(size if receiver is None else receiver)
+    generator = torch.Generator().manual_seed(int(seed))
+
+    if init == "transport":
+        h0, _, _ = transport_heights(target.cpu(), float(size), float(distance), grid, index, receiver,
+                                     generator=generator)
+    else:
+        h0 = torch.zeros((grid, grid), dtype=torch.float64)
+    h0 = h0.to(dtype=dtype, device=device)
+    heights = h0.clone().requires_grad_(True)
+    spacing = float(size) / (grid - 1)
+    curvature_scale = float(distance) * (index - 1.0) / spacing ** 2
+    scale = H * W  # images in units of their mean pixel value (unit power over H W pixels)
+    goal = _gaussian_blur(target, blur) * scale
+
+    initial_image = None
+    if init == "transport":
+        with torch.no_grad():
+            _, sc = make_scene(h0, size, distance, thickness, material, (W, H), receiver)
+            initial_image = trace(sc, rays=design_rays(final_rays or rays, size, thickness, dtype, device, generator,
+                                                       wavelength), dtype=dtype).image
+
+    optimizer = torch.optim.Adam([heights], lr=lr)
+    losses = []
+    for step in range(steps):
+        optimizer.zero_grad(set_to_none=True)
+        _, sc = make_scene(heights, size, distance, thickness, material, (W, H), receiver)
+        batch = design_rays(rays, size, thickness, dtype, device, generator, wavelength)
+        image = trace(sc, rays=batch, dtype=dtype).image
+        data = ((_gaussian_blur(image, blur) * scale - goal) ** 2).mean()
+        d2x = heights[:, 2:] - 2 * heights[:, 1:-1] + heights[:, :-2]
+        d2y = heights[2:] - 2 * heights[1:-1] + heights[:-2]
+        smooth = ((d2x * curvature_scale) ** 2).mean() + ((d2y * curvature_scale) ** 2).mean()
+        loss = data + smoothness * smooth
+        loss.backward()
+        optimizer.step()
+        with torch.no_grad():  # the lowest node of the extended net stays at z = 0: the slab stays closed
+            heights -= extend(heights).min()
+        losses.append(float(loss.detach()))
+        if progress is not None:
+            progress(step + 1, steps, losses[-1])
+
+    final = heights.detach().clone()
+    surface, scene = make_scene(final, size, distance, thickness, material, (W, H), receiver)
+    with torch.no_grad():
+        result = trace(scene, rays=design_rays(final_rays or rays, size, thickness, dtype, device, generator,
+                                               wavelength), dtype=dtype)
+    return Design(final, surface, scene, losses, result.image, initial_image, target, time.perf_counter() - clock,
+                  result.stats, wavelength)
+
+
+def image_figures(image, target):
+    """Figures of merit of a caustic `image` against `target` (both `[H, W]`, any scale):
+    a global SSIM-like score (one window over the whole image, constants of Wang et al.
+    2004 for images scaled to peak 1), the correlation, and the power centroids (column, row)."""
+    a = image.detach().to(torch.float64)
+    b = target.detach().to(torch.float64)
+    a, b = a / a.sum(), b / b.sum()
+    peak = float(torch.maximum(a.max(), b.max()))
+    a, b = a / peak, b / peak
+    ma, mb = a.mean(), b.mean()
+    va, vb = a.var(unbiased=False), b.var(unbiased=False)
+    cov = ((a - ma) * (b - mb)).mean()
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    ssim = ((2 * ma * mb + c1) * (2 * cov + c2)) / ((ma ** 2 + mb ** 2 + c1) * (va + vb + c2))
+    H, W = a.shape
+    rows = torch.arange(H, dtype=torch.float64).view(-1, 1)
+    cols = torch.arange(W, dtype=torch.float64).view(1, -1)
+
+    def centroid(x):
+        return float((x * cols).sum() / x.sum()), float((x * rows).sum() / x.sum())
+
+    return {"ssim": float(ssim), "correlation": float(cov / (va.sqrt() * vb.sqrt())),
+            "centroid": centroid(a), "target_centroid": centroid(b)}
