@@ -4,9 +4,11 @@
   trace   the same without Blender: detector image and summary
   scenes  list the built-in scenes
   bench   error against run time of the core's methods (no Blender needed)
+  caustic design a glass slab whose light draws a target picture (no Blender needed)
   addon   `addon build`: the Blender extension zip (see addon/README.md)
 """
 import argparse
+import math
 import sys
 
 
@@ -20,6 +22,37 @@ def _bench(args):
         write_atomic(args.out, text.encode())
         print(f"written to {args.out}")
     return 0
+
+
+def _caustic(args):
+    from .caustic import run
+    from .caustic_targets import TargetError, describe
+    from .pipeline import OutputError
+
+    if args.targets:
+        print("\n".join(describe()))
+        return 0
+    if args.target is None:
+        sys.stderr.write("error: TARGET: missing (an image file or a built-in target; --targets lists them)\n")
+        return 1
+    try:
+        run(args.target, out=args.out, size=args.size, steps=args.steps, rays=args.rays, grid=args.grid,
+            lens_size=args.lens_size, distance=args.distance, glass=args.glass, thickness=args.thickness, seed=args.seed,
+            exit_on_interrupt=True)
+    except (TargetError, OutputError, ValueError) as error:
+        sys.stderr.write(f"error: {error}\n")
+        return 1
+    return 0
+
+
+def _number(text):
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not value > 0 or math.isinf(value):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return value
 
 
 def _resolution(text):
@@ -143,6 +176,24 @@ def parser():
     bench.add_argument("--quick", action="store_true", help="fewer rays and steps (seconds instead of a minute)")
     bench.add_argument("--no-mesh", action="store_true", help="leave out the mesh rows")
     bench.set_defaults(run=_bench)
+    blurb = "design a glass slab whose caustic draws TARGET (an image file or a built-in target)"
+    caustic = commands.add_parser("caustic", help=blurb, description=blurb[0].upper() + blurb[1:] + ": an optimal-"
+                                  "transport start, then Adam on the exit face through the refracting trace. Writes "
+                                  "heights.npy, lens.obj, caustic.png, target.png, caustic.toml and summary.json into "
+                                  "--out. Lengths in mm.")
+    caustic.add_argument("target", nargs="?", default=None, help="an image file (PNG, JPEG, ...) or a built-in target")
+    caustic.add_argument("--targets", action="store_true", help="list the built-in targets")
+    caustic.add_argument("--out", default="caustic", help="output folder (default: caustic)")
+    caustic.add_argument("--size", type=lambda t: _integer(t, 8), default=256, help="the target's and receiver's pixels per side (default 256)")
+    caustic.add_argument("--steps", type=_non_negative, default=200, help="Adam steps (default 200; 0: the transport start only)")
+    caustic.add_argument("--rays", type=_positive, default=200_000, help="rays per step (default 200,000)")
+    caustic.add_argument("--grid", type=lambda t: _integer(t, 4), default=64, help="control heights per side (default 64)")
+    caustic.add_argument("--lens-size", type=_number, default=50.0, dest="lens_size", help="the slab's square side, mm (default 50)")
+    caustic.add_argument("--distance", type=_number, default=300.0, help="exit face to receiver, mm (default 300)")
+    caustic.add_argument("--thickness", type=_number, default=5.0, help="the slab's thinnest, mm (default 5)")
+    caustic.add_argument("--glass", default="N-BK7", help="a catalogue glass (default N-BK7)")
+    caustic.add_argument("--seed", type=_non_negative, default=0, help="random seed (default 0)")
+    caustic.set_defaults(run=_caustic)
     from .addon_build import add_subcommand  # `addon build`: the Blender extension zip (no torch needed)
     add_subcommand(commands)
     return top
