@@ -52,6 +52,20 @@ def best_times(fns, repeats=20):
     return best
 
 
+def time_intersections(pairs, repeats):
+    """The best time of `surface.intersect(rays)` for each `(surface, rays)` pair, the pairs
+    timed in turn (`best_times`), without gradients."""
+    fns = {k: (lambda surface, rays: lambda: surface.intersect(rays))(surface, rays) for k, (surface, rays) in enumerate(pairs)}
+    with torch.no_grad():
+        best = best_times(fns, repeats=repeats)
+    return [best[k] for k in range(len(pairs))]
+
+
+def error_note(differ):
+    """The error measure of the iterative surfaces' rows, with the hit/miss disagreements."""
+    return "distance error / max(distance, 1) vs longdouble" + (f"; {differ} hit/miss differ" if differ else "")
+
+
 def _ld(tensor):
     return tensor.detach().cpu().numpy().astype(LD)
 

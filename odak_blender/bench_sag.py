@@ -30,7 +30,7 @@ from core import Rays
 from core.surfaces import Circular
 from core.surfaces.sag import Sag
 
-from .bench import best_times
+from .bench import error_note, time_intersections
 
 LD = np.longdouble
 APERTURE = 10.0  # mm, the radius of every surface's circular aperture
@@ -203,7 +203,7 @@ def rows(quick=False):
     (2 with --quick), so that a slow spell of a shared machine falls on all of them alike."""
     count = 100_000 if quick else 1_000_000
     repeats = 2 if quick else 5
-    cases, fns = [], {}
+    cases = []
     for name, radius, conic, coefficients in SURFACES:
         o64, d64 = rays_for(radius, conic, coefficients, count)
         asphere = bool(coefficients)
@@ -220,26 +220,20 @@ def rows(quick=False):
                 surface = copy.copy(base.to(dtype))
                 if ulps is not None:
                     surface.newton_ulps = ulps
-                key = len(cases)
                 cases.append((name, asphere, dtype, ulps, surface, rays, reference))
-                fns[key] = (lambda surface, rays: lambda: surface.intersect(rays))(surface, rays)
-    with torch.no_grad():
-        best = best_times(fns, repeats=repeats)
+    times = time_intersections([(c[4], c[5]) for c in cases], repeats)
     out = []
-    for key, (name, asphere, dtype, ulps, surface, rays, reference) in enumerate(cases):
+    for (name, asphere, dtype, ulps, surface, rays, reference), elapsed in zip(cases, times):
         with torch.no_grad():
-            hit = surface.intersect(rays)
+            hit = surface.intersect(rays)  # (its iteration counters describe this call)
         iterations = getattr(surface, "last_iterations", None) if asphere else 0
         error, differ = _error(hit.t, reference)
-        note = "distance error / max(distance, 1) vs longdouble"
-        if differ:
-            note += f"; {differ} hit/miss differ"
         out.append(dict(surface=name,
                         method=("safeguarded Newton from the conic" if asphere else "closed form (conic roots)"),
                         tolerance="-" if ulps is None else f"{ulps:g} ulps",
                         iterations="-" if iterations is None else str(iterations),
-                        dtype=str(dtype).replace("torch.", ""), rays=count, time_s=best[key],
-                        ns_per_ray=best[key] / count * 1e9, worst_error=error, note=note))
+                        dtype=str(dtype).replace("torch.", ""), rays=count, time_s=elapsed,
+                        ns_per_ray=elapsed / count * 1e9, worst_error=error, note=error_note(differ)))
     return out
 
 

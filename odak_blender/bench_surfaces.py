@@ -26,7 +26,7 @@ import torch
 
 from core import Rays
 
-from .bench import best_times
+from .bench import error_note, time_intersections
 from .bench_sag import _error
 
 LD = np.longdouble
@@ -201,7 +201,7 @@ def rows(quick=False):
     (the cases timed in turn, best of 5 rounds, 2 with --quick)."""
     count = 20_000 if quick else 200_000
     repeats = 2 if quick else 5
-    cases, fns = [], {}
+    cases = []
     for name, method, make in CASES:
         try:
             base, o, d, reference_of = make(count, np.random.default_rng(11))
@@ -213,22 +213,16 @@ def rows(quick=False):
             for ulps in TOLERANCES:
                 surface = copy.copy(base.to(dtype))
                 surface.newton_ulps = ulps
-                key = len(cases)
                 cases.append((name, method, dtype, ulps, surface, rays, reference))
-                fns[key] = (lambda surface, rays: lambda: surface.intersect(rays))(surface, rays)
-    with torch.no_grad():
-        best = best_times(fns, repeats=repeats)
+    times = time_intersections([(c[4], c[5]) for c in cases], repeats)
     out = []
-    for key, (name, method, dtype, ulps, surface, rays, reference) in enumerate(cases):
+    for (name, method, dtype, ulps, surface, rays, reference), elapsed in zip(cases, times):
         with torch.no_grad():
-            hit = surface.intersect(rays)
+            hit = surface.intersect(rays)  # (its iteration counters describe this call)
         error, differ = _error(torch.where(hit.mask, hit.t, torch.full_like(hit.t, float("inf"))), reference)
-        note = "distance error / max(distance, 1) vs longdouble"
-        if differ:
-            note += f"; {differ} hit/miss differ"
         out.append(dict(surface=name, method=method, tolerance=f"{ulps:g} ulps", iterations=_iterations(surface),
-                        dtype=str(dtype).replace("torch.", ""), rays=count, time_s=best[key],
-                        ns_per_ray=best[key] / count * 1e9, worst_error=error, note=note))
+                        dtype=str(dtype).replace("torch.", ""), rays=count, time_s=elapsed,
+                        ns_per_ray=elapsed / count * 1e9, worst_error=error, note=error_note(differ)))
     return out
 
 

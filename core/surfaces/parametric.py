@@ -735,20 +735,14 @@ class Parametric(Surface):
             # elsewhere: land half way there.
             ones = torch.ones_like(dt)
             scale = ones
-            if not pu:
-                nu_ = ua + du
-                safe = du.where(du != 0, ones)
-                if "u1" not in poles:
-                    scale = torch.where(nu_ > u1, torch.minimum(scale, 0.5 * (u1 - ua) / safe), scale)
-                if "u0" not in poles:
-                    scale = torch.where(nu_ < u0, torch.minimum(scale, 0.5 * (u0 - ua) / safe), scale)
-            if not pv:
-                nv_ = va + dv
-                safe = dv.where(dv != 0, ones)
-                if "v1" not in poles:
-                    scale = torch.where(nv_ > v1, torch.minimum(scale, 0.5 * (v1 - va) / safe), scale)
-                if "v0" not in poles:
-                    scale = torch.where(nv_ < v0, torch.minimum(scale, 0.5 * (v0 - va) / safe), scale)
+            for periodic, x, dx, lo, hi, name in ((pu, ua, du, u0, u1, "u"), (pv, va, dv, v0, v1, "v")):
+                if periodic:
+                    continue
+                new_x, safe = x + dx, dx.where(dx != 0, ones)
+                if name + "1" not in poles:
+                    scale = torch.where(new_x > hi, torch.minimum(scale, 0.5 * (hi - x) / safe), scale)
+                if name + "0" not in poles:
+                    scale = torch.where(new_x < lo, torch.minimum(scale, 0.5 * (lo - x) / safe), scale)
             done = ~bad & ((~singular & (move <= tol)) | (kernels.inf_norm(G) <= RESIDUAL_ULPS * eps * X))
             short = (scale < 1) & ~done & ~bad
             scale = torch.where(done | bad, torch.ones_like(scale), scale.clamp(min=0))
