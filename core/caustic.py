@@ -233,6 +233,98 @@ def make_scene(heights, size, distance, thickness, material, resolution, receive
     return surface, Scene([], [Element("caustic", surface, "refract", material)], detector=detector)
 
 
+class Designer:
+    """A caustic design that runs one Adam step at a time (`design` runs it to the end; the
+    add-on steps it from a modal operator so Blender stays responsive). Arguments as `design`.
+
+    After construction the transport start is done (`initial_heights`). `step()` runs one
+    Adam step and returns its loss; `image` is that step's simulated image (power, detached)
+    and `losses` every step's loss. `finish(final_rays)` traces the current heights once more
+    with fresh rays and returns the `Design`.
+    """
+
+    def __init__(self, target, size=50.0, distance=300.0, grid=64, glass="N-BK7", thickness=5.0, rays=200_000,
+                 lr=2e-3, smoothness=1e-4, seed=0, init="transport", dtype=torch.float64, receiver=None,
+                 blur=BLUR_SIGMA, wavelength=D_LINE, device="cpu", initial_rays=None):
+        self.clock = time.perf_counter()
+        if init not in ("transport", "flat"):
+            raise ValueError(f"init: expected 'transport' or 'flat', got {init!r}")
+        if isinstance(grid, bool) or not isinstance(grid, int) or grid < 4:
+            raise ValueError(f"grid: expected an integer >= 4, got {grid!r}")
+        for name, value in (("size", size), ("distance", distance), ("thickness", thickness)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+                raise ValueError(f"{name}: expected a number > 0, got {value!r}")
+        if isinstance(rays, bool) or not isinstance(rays, int) or rays < 1:
+            raise ValueError(f"rays: expected an integer >= 1, got {rays!r}")
+        self.material = glass_named(glass) if isinstance(glass, str) else glass
+        self.index = float(self.material.index(wavelength)) if hasattr(self.material, "index") else float(self.material)
+        self.target = _target(target, dtype).to(device)
+        self.size, self.distance, self.thickness = float(size), float(distance), float(thickness)
+        self.receiver = float(size if receiver is None else receiver)
+        self.rays, self.dtype, self.device, self.wavelength, self.blur = rays, dtype, device, wavelength, blur
+        self.smoothness, self.grid = smoothness, grid
+        H, W = self.target.shape
+        self.resolution = (W, H)
+        self.generator = torch.Generator().manual_seed(int(seed))
+        if init == "transport":
+            h0, _, _ = transport_heights(self.target.cpu(), self.size, self.distance, grid, self.index, self.receiver,
+                                         generator=self.generator)
+        else:
+            h0 = torch.zeros((grid, grid), dtype=torch.float64)
+        self.initial_heights = h0.to(dtype=dtype, device=device)
+        self.heights = self.initial_heights.clone().requires_grad_(True)
+        spacing = self.size / (grid - 1)
+        self.curvature_scale = self.distance * (self.index - 1.0) / spacing ** 2
+        self.scale = H * W  # images in units of their mean pixel value (unit power over H W pixels)
+        self.goal = _gaussian_blur(self.target, blur) * self.scale
+        self.initial_image = None
+        if init == "transport":
+            self.initial_image = self.trace(self.initial_heights, initial_rays or rays).image
+        self.optimizer = torch.optim.Adam([self.heights], lr=lr)
+        self.losses = []
+        self.image = self.initial_image
+
+    def trace(self, heights, rays):
+        """An independent trace (no gradients) of `heights` with `rays` fresh rays: the `Result`."""
+        with torch.no_grad():
+            _, scene = make_scene(heights.detach(), self.size, self.distance, self.thickness, self.material,
+                                  self.resolution, self.receiver)
+            return trace(scene, rays=design_rays(rays, self.size, self.thickness, self.dtype, self.device,
+                                                 self.generator, self.wavelength), dtype=self.dtype)
+
+    def step(self):
+        """One Adam step on fresh jittered rays; returns its loss."""
+        heights = self.heights
+        self.optimizer.zero_grad(set_to_none=True)
+        _, scene = make_scene(heights, self.size, self.distance, self.thickness, self.material, self.resolution,
+                              self.receiver)
+        batch = design_rays(self.rays, self.size, self.thickness, self.dtype, self.device, self.generator,
+                            self.wavelength)
+        image = trace(scene, rays=batch, dtype=self.dtype).image
+        data = ((_gaussian_blur(image, self.blur) * self.scale - self.goal) ** 2).mean()
+        d2x = heights[:, 2:] - 2 * heights[:, 1:-1] + heights[:, :-2]
+        d2y = heights[2:] - 2 * heights[1:-1] + heights[:-2]
+        smooth = ((d2x * self.curvature_scale) ** 2).mean() + ((d2y * self.curvature_scale) ** 2).mean()
+        loss = data + self.smoothness * smooth
+        loss.backward()
+        self.optimizer.step()
+        with torch.no_grad():  # the lowest node of the extended net stays at z = 0: the slab stays closed
+            heights -= extend(heights).min()
+        self.image = image.detach()
+        self.losses.append(float(loss.detach()))
+        return self.losses[-1]
+
+    def finish(self, final_rays=None):
+        """The `Design` of the current heights, its image an independent trace with `final_rays`
+        (default: the rays per step) fresh rays."""
+        final = self.heights.detach().clone()
+        surface, scene = make_scene(final, self.size, self.distance, self.thickness, self.material, self.resolution,
+                                    self.receiver)
+        result = self.trace(final, final_rays or self.rays)
+        return Design(final, surface, scene, list(self.losses), result.image, self.initial_image, self.target,
+                      time.perf_counter() - self.clock, result.stats, self.wavelength)
+
+
 def design(target, size=50.0, distance=300.0, grid=64, glass="N-BK7", thickness=5.0, rays=200_000, steps=200,
            lr=2e-3, smoothness=1e-4, seed=0, init="transport", progress=None, dtype=torch.float64, receiver=None,
            blur=BLUR_SIGMA, wavelength=D_LINE, final_rays=None, device="cpu"):
@@ -250,71 +342,17 @@ def design(target, size=50.0, distance=300.0, grid=64, glass="N-BK7", thickness=
     the loss's Gaussian sigma in pixels. wavelength: the design wavelength, nm.
     final_rays: rays of the independent final trace (default `rays`). device: where the
     traces run (stage 1 runs on the CPU).
-    Returns a `Design`.
+    Returns a `Design`. `Designer` is the same, one step at a time.
     """
-    clock = time.perf_counter()
-    if init not in ("transport", "flat"):
-        raise ValueError(f"init: expected 'transport' or 'flat', got {init!r}")
-    if isinstance(grid, bool) or not isinstance(grid, int) or grid < 4:
-        raise ValueError(f"grid: expected an integer >= 4, got {grid!r}")
-    for name, value in (("size", size), ("distance", distance), ("thickness", thickness)):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-            raise ValueError(f"{name}: expected a number > 0, got {value!r}")
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
         raise ValueError(f"steps: expected an integer >= 0, got {steps!r}")
-    material = glass_named(glass) if isinstance(glass, str) else glass
-    index = float(material.index(wavelength)) if hasattr(material, "index") else float(material)
-    target = _target(target, dtype).to(device)
-    H, W = target.shape
-    receiver = float(size if receiver is None else receiver)
-    generator = torch.Generator().manual_seed(int(seed))
-
-    if init == "transport":
-        h0, _, _ = transport_heights(target.cpu(), float(size), float(distance), grid, index, receiver,
-                                     generator=generator)
-    else:
-        h0 = torch.zeros((grid, grid), dtype=torch.float64)
-    h0 = h0.to(dtype=dtype, device=device)
-    heights = h0.clone().requires_grad_(True)
-    spacing = float(size) / (grid - 1)
-    curvature_scale = float(distance) * (index - 1.0) / spacing ** 2
-    scale = H * W  # images in units of their mean pixel value (unit power over H W pixels)
-    goal = _gaussian_blur(target, blur) * scale
-
-    initial_image = None
-    if init == "transport":
-        with torch.no_grad():
-            _, sc = make_scene(h0, size, distance, thickness, material, (W, H), receiver)
-            initial_image = trace(sc, rays=design_rays(final_rays or rays, size, thickness, dtype, device, generator,
-                                                       wavelength), dtype=dtype).image
-
-    optimizer = torch.optim.Adam([heights], lr=lr)
-    losses = []
+    designer = Designer(target, size, distance, grid, glass, thickness, rays, lr, smoothness, seed, init, dtype,
+                        receiver, blur, wavelength, device, initial_rays=final_rays)
     for step in range(steps):
-        optimizer.zero_grad(set_to_none=True)
-        _, sc = make_scene(heights, size, distance, thickness, material, (W, H), receiver)
-        batch = design_rays(rays, size, thickness, dtype, device, generator, wavelength)
-        image = trace(sc, rays=batch, dtype=dtype).image
-        data = ((_gaussian_blur(image, blur) * scale - goal) ** 2).mean()
-        d2x = heights[:, 2:] - 2 * heights[:, 1:-1] + heights[:, :-2]
-        d2y = heights[2:] - 2 * heights[1:-1] + heights[:-2]
-        smooth = ((d2x * curvature_scale) ** 2).mean() + ((d2y * curvature_scale) ** 2).mean()
-        loss = data + smoothness * smooth
-        loss.backward()
-        optimizer.step()
-        with torch.no_grad():  # the lowest node of the extended net stays at z = 0: the slab stays closed
-            heights -= extend(heights).min()
-        losses.append(float(loss.detach()))
+        loss = designer.step()
         if progress is not None:
-            progress(step + 1, steps, losses[-1])
-
-    final = heights.detach().clone()
-    surface, scene = make_scene(final, size, distance, thickness, material, (W, H), receiver)
-    with torch.no_grad():
-        result = trace(scene, rays=design_rays(final_rays or rays, size, thickness, dtype, device, generator,
-                                               wavelength), dtype=dtype)
-    return Design(final, surface, scene, losses, result.image, initial_image, target, time.perf_counter() - clock,
-                  result.stats, wavelength)
+            progress(step + 1, steps, loss)
+    return designer.finish(final_rays)
 
 
 def image_figures(image, target):
