@@ -3,17 +3,19 @@ wrong with `self.report({'ERROR'}, ...)` and returns CANCELLED; every one that c
 scene pushes an undo step."""
 import math
 import os
+import threading
 import time
 
 import bmesh
 import bpy
+import mathutils
 import numpy as np
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, IntVectorProperty,
                        StringProperty)
 
 from . import deps, drawing, reading
-from .properties import (KIND_OF_LIGHT, LENS_DEFAULTS, LIGHT_TYPES, MEDIA, PATH_OPTIONS, ROLES, SOURCE_KINDS,
-                         glass_property)
+from .properties import (CAUSTIC_DEFAULTS, KIND_OF_LIGHT, LENS_DEFAULTS, LIGHT_TYPES, MEDIA, PATH_OPTIONS, ROLES,
+                         SOURCE_KINDS, caustic_properties, glass_property)
 
 UNDO = {"REGISTER", "UNDO"}
 
@@ -475,5 +477,399 @@ class ODAK_OT_check_torch(bpy.types.Operator):
         return {"FINISHED"}
 
 
+# ------------------------------------------------------------------ caustic design
+
+LR_PER_SIZE = 2e-3 / 50.0  # Adam's step per unit of the lens's side: the core's 2e-3 (mm) for its 50 mm lens
+CAUSTIC_FIELDS = tuple(CAUSTIC_DEFAULTS)
+POLL_SECONDS = 0.2  # how often the modal operator looks at the running design
+_active = []  # the CausticRun the modal operator is driving (at most one)
+
+
+class CausticError(ValueError):
+    """A caustic design cannot start as the settings and the selection stand; the message says why."""
+
+
+class CausticJob:
+    """A caustic design run one Adam step at a time, in a thread of its own (`start`) or in the
+    caller's (`run`). Nothing here touches bpy: `make_designer()` builds the core's
+    `core.caustic.Designer` (its optimal-transport start), then `steps` calls of its `step()`, with
+    a look at `cancel()` between them, then `finish(final_rays)`.
+
+    phase: 'waiting', 'starting' (building the designer), 'stepping', 'finishing' (the final
+    trace), then 'done' (`design` holds the core's Design), 'cancelled' or 'failed' (`error`).
+    steps_done, loss: the steps so far and the last one's loss. on_step(job): called in the job's
+    thread after each step."""
+
+    def __init__(self, make_designer, steps, final_rays=None, on_step=None):
+        self.make_designer = make_designer
+        self.steps = int(steps)
+        self.final_rays = final_rays
+        self.on_step = on_step
+        self.phase = "waiting"
+        self.steps_done = 0
+        self.loss = None
+        self.design = None
+        self.error = None
+        self.seconds = 0.0
+        self._step_seconds = []
+        self._cancel = threading.Event()
+        self._thread = None
+
+    def start(self):
+        """Run the design in a new (daemon) thread; returns self at once."""
+        self._begin()
+        self._thread = threading.Thread(target=self._work, name="odak caustic design", daemon=True)
+        self._thread.start()
+        return self
+
+    def run(self):
+        """Run the design to the end in this thread; returns the final phase."""
+        self._begin()
+        self._work()
+        return self.phase
+
+    def _begin(self):
+        if self.phase != "waiting":
+            raise RuntimeError(f"the caustic job has run already ({self.phase})")
+        self.phase = "starting"
+
+    def cancel(self):
+        """Ask the job to stop: it does after the step under way (nothing it made is kept)."""
+        self._cancel.set()
+
+    @property
+    def cancelling(self):
+        return self._cancel.is_set()
+
+    @property
+    def running(self):
+        return self.phase in ("starting", "stepping", "finishing")
+
+    def wait(self, timeout=None):
+        """Wait for the thread to end (at most `timeout` s); True when the job has ended."""
+        if self._thread is not None:
+            self._thread.join(timeout)
+        return not self.running
+
+    def seconds_left(self):
+        """About how long the rest takes (the mean step so far times the steps left, and half a step
+        for the final trace, which has no backward pass); None before the first step."""
+        if not self._step_seconds:
+            return None
+        mean = sum(self._step_seconds) / len(self._step_seconds)
+        return mean * (self.steps - self.steps_done + 0.5)
+
+    def progress(self):
+        """One line of text: where the design is."""
+        if self.phase in ("waiting", "starting"):
+            text = "optimal-transport start"
+        elif self.phase in ("stepping", "finishing"):
+            text = f"step {self.steps_done}/{self.steps}"
+            if self.loss is not None:
+                text += f", loss {self.loss:.4g}"
+            left = self.seconds_left()
+            if self.phase == "finishing":
+                text += ", the final trace"
+            elif left is not None:
+                text += f", about {left:.0f} s left"
+        else:
+            text = f"{self.phase} after {self.steps_done}/{self.steps} steps"
+        return text + (" (cancelling after this step)" if self.cancelling and self.running else "")
+
+    def _work(self):
+        clock = time.perf_counter()
+        try:
+            designer = self.make_designer()
+            while self.steps_done < self.steps and not self._cancel.is_set():
+                self.phase = "stepping"
+                tick = time.perf_counter()
+                loss = designer.step()
+                self._step_seconds.append(time.perf_counter() - tick)
+                self.loss = loss
+                self.steps_done += 1
+                if self.on_step is not None:
+                    self.on_step(self)
+            if self._cancel.is_set():
+                self.phase = "cancelled"
+                return
+            self.phase = "finishing"
+            self.design = designer.finish(self.final_rays)
+            self.phase = "done"
+        except Exception as error:  # reported by the operator that drives the job
+            self.error = error
+            self.phase = "failed"
+        finally:
+            self.seconds = time.perf_counter() - clock
+
+
+def _caustic_plane(context):
+    """`(object, frame [4, 4], side)` of the one selected plane: the frame's origin is the centre of
+    the mesh's local bounding box, its axes the object's local X, Y (unit, orthogonalised) and the
+    normal (local +Z); side its world-space size (square). CausticError where it is not one."""
+    selected = list(context.selected_objects)
+    if not selected:
+        raise CausticError("nothing selected: select the plane (a mesh) to design the caustic lens on")
+    if len(selected) > 1:
+        raise CausticError(f"{len(selected)} objects selected: select the one plane to design the caustic lens on")
+    obj = selected[0]
+    if obj.type != "MESH":
+        raise CausticError(f"{obj.name!r} is a {obj.type.lower()} object, not a plane: select a mesh plane")
+    mesh = obj.data
+    if len(mesh.vertices) < 3:
+        raise CausticError(f"{obj.name!r} has {len(mesh.vertices)} vertices: select a plane")
+    co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+    mesh.vertices.foreach_get("co", co)
+    co = co.reshape(-1, 3).astype(np.float64)
+    low, high = co.min(axis=0), co.max(axis=0)
+    span = high - low
+    if not (span[0] > 0 and span[1] > 0) or span[2] > 1e-6 * max(span[0], span[1]):
+        raise CausticError(f"{obj.name!r} is not a plane: its mesh spans {span[0]:g} x {span[1]:g} x {span[2]:g} along "
+                           f"its local X, Y, Z (expected a flat rectangle in its local XY plane)")
+    world = np.array(obj.matrix_world, dtype=np.float64)
+    axes = np.linalg.norm(world[:3, :2], axis=0)
+    sx, sy = span[0] * axes[0], span[1] * axes[1]
+    if not (sx > 1e-12 and sy > 1e-12):
+        raise CausticError(f"{obj.name!r}: its transform flattens it (a zero scale?)")
+    if abs(sx - sy) > 1e-4 * max(sx, sy):
+        raise CausticError(f"{obj.name!r} is {sx:g} x {sy:g}: the caustic lens is square, give the plane equal X and Y "
+                           f"sizes")
+    ex = world[:3, 0] / axes[0]
+    ez = np.cross(ex, world[:3, 1] / axes[1])
+    if not np.linalg.norm(ez) > 1e-9:
+        raise CausticError(f"{obj.name!r}: its transform has no plane (local X and Y are parallel)")
+    ez /= np.linalg.norm(ez)
+    frame = np.eye(4)
+    frame[:3, 0], frame[:3, 1], frame[:3, 2] = ex, np.cross(ez, ex), ez
+    frame[:3, 3] = world[:3, :3] @ ((low + high) / 2) + world[:3, 3]
+    return obj, frame, float(0.5 * (sx + sy))
+
+
+def _caustic_numbers(settings):
+    """A CausticError for the first setting out of range."""
+    checks = (("resolution", settings.resolution, 8 <= settings.resolution <= 4096, "8..4096 pixels"),
+              ("steps", settings.steps, settings.steps >= 0, "an integer >= 0"),
+              ("rays", settings.rays, settings.rays >= 1, "a positive integer"),
+              ("grid", settings.grid, 4 <= settings.grid <= 1024, "4..1024 control heights"),
+              ("distance", settings.distance, math.isfinite(settings.distance) and settings.distance > 0,
+               "a positive length"),
+              ("thickness", settings.thickness, math.isfinite(settings.thickness) and settings.thickness > 0,
+               "a positive length"))
+    for name, value, ok, expected in checks:
+        if not ok:
+            raise CausticError(f"{name}: expected {expected}, got {value:g}")
+
+
+def _caustic_target(settings):
+    """`(picture [n, n], what)` of the settings' target, resampled to `resolution`; CausticError
+    naming the property where it cannot be read."""
+    targets = deps.vendored("odak_blender.caustic_targets")
+    if settings.target == "FILE":
+        prop, path = "filepath", settings.filepath.strip()
+        if not path:
+            raise CausticError("filepath: no target image chosen: pick an image file (or a built-in target)")
+        if path.startswith("//") and not bpy.data.filepath:
+            raise CausticError(f"filepath: {path!r} is relative to the .blend, which is not saved yet: save it or give "
+                               f"an absolute path")
+        spec = os.path.abspath(bpy.path.abspath(path))
+        what = os.path.basename(spec)
+    else:
+        prop, spec, what = "target", settings.target, f"the built-in {settings.target!r}"
+    try:
+        picture = targets.load_target(spec, int(settings.resolution))
+    except targets.TargetError as error:
+        text = str(error)
+        raise CausticError(f"{prop}: {text[len('TARGET: '):] if text.startswith('TARGET: ') else text}") from None
+    except ImportError as error:
+        raise CausticError(f"{prop}: reading the target needs Pillow and scikit-image beside torch "
+                           f"(pip install scikit-image): {error}") from None
+    return picture, what
+
+
+class CausticRun:
+    """One Design Caustic from its start to what it leaves in the scene: the plane and its frame as
+    they were when it started (the lens goes there even if the plane moves meanwhile), the settings,
+    and the job. `conclude(context)` makes the objects of a finished job (nothing for a cancelled or
+    failed one) and returns `(operator status, report level, message)`."""
+
+    def __init__(self, plane, frame, size, settings, target, what, material, stack, job):
+        self.plane_name, self.frame, self.size = plane.name, frame, size
+        self.settings = {name: getattr(settings, name) for name in CAUSTIC_FIELDS}
+        self.settings["glass"] = self.settings["glass"].strip()
+        self.target, self.what, self.material, self.stack, self.job = target, what, material, stack, job
+
+    def conclude(self, context):
+        job = self.job
+        if job.running:
+            raise RuntimeError("the caustic design is still running")
+        if job.phase == "cancelled" or job.cancelling:
+            return ({"CANCELLED"}, "WARNING", f"caustic design cancelled after {job.steps_done} of {job.steps} steps: "
+                                              f"nothing was added")
+        if job.phase == "failed":
+            return {"CANCELLED"}, "ERROR", f"the caustic design failed: {type(job.error).__name__}: {job.error}"
+        lens, receiver, plane = self._build(context, job.design)
+        losses = job.design.losses
+        loss = f", loss {losses[0]:.4g} -> {losses[-1]:.4g}" if losses else ""
+        hidden = f"; hid {plane.name!r}" if plane is not None else ""
+        return ({"FINISHED"}, "INFO",
+                f"designed {lens.name!r} for {self.what}: {job.steps} steps of {self.settings['rays']:,} rays in "
+                f"{job.seconds:.1f} s{loss}; {receiver.name!r} shows its caustic "
+                f"({float(job.design.image.sum()):.3g} of the beam's power){hidden}")
+
+    def _build(self, context, design):
+        stack, s = self.stack, self.settings
+        collection = context.collection or context.scene.collection
+        frame = mathutils.Matrix(self.frame.tolist())
+        glass = stack.blender.glass_material(self.material, name="Caustic lens glass")
+        lens = stack.blender.add_tessellated(design.surface.tessellate(), name="Caustic lens", material=glass,
+                                             collection=collection, kind="caustic lens")
+        glass.name = f"{lens.name} {s['glass']}"
+        lens.matrix_world = frame
+        lens.odak.interaction, lens.odak.medium, lens.odak.glass = "REFRACT", "GLASS", s["glass"]
+        lens.odak.role = "ELEMENT"
+        lens["odak_caustic"] = {"target": self.what, "size": self.size, "distance": s["distance"],
+                                "thickness": s["thickness"], "grid": s["grid"], "steps": len(design.losses),
+                                "rays": s["rays"], "loss": design.losses[-1] if design.losses else 0.0}
+        receiver = _quad(stack.blender, "Caustic receiver", self.size, self.size, uv=True)
+        collection.objects.link(receiver)
+        receiver.matrix_world = frame @ mathutils.Matrix.Translation((0.0, 0.0, s["distance"]))
+        receiver.odak.resolution = (s["resolution"], s["resolution"])
+        receiver.odak.role = "DETECTOR"
+        _unmark_other_detectors(context, receiver)
+        drawing.show_detector_image(receiver, design.image, stack)
+        plane = bpy.data.objects.get(self.plane_name)
+        if plane is not None:
+            plane.hide_render = True
+            try:
+                plane.hide_set(True)
+            except RuntimeError:  # not in this view layer
+                pass
+        for other in context.selected_objects:
+            other.select_set(False)
+        lens.select_set(True)
+        context.view_layer.objects.active = lens
+        return lens, receiver, plane
+
+
+def start_caustic(context, settings, on_step=None):
+    """A CausticRun (its job not started) for the selected plane and `settings` (anything with the
+    Design Caustic properties: the operator, `scene.odak_caustic`). CausticError, with the property
+    and what was wrong, before anything is made; MissingTorch where torch is not importable."""
+    _caustic_numbers(settings)
+    plane, frame, size = _caustic_plane(context)
+    target, what = _caustic_target(settings)
+    stack = deps.stack(context)
+    try:
+        material = stack.materials.glass(settings.glass.strip())
+    except ValueError as error:
+        text = str(error)
+        raise CausticError(f"glass: {text[len('glass: '):] if text.startswith('glass: ') else text}") from None
+    caustic = deps.vendored("core.caustic")
+    grid, rays = int(settings.grid), int(settings.rays)
+    distance, thickness = float(settings.distance), float(settings.thickness)
+
+    def make_designer():
+        return caustic.Designer(target, size=size, distance=distance, grid=grid, glass=material, thickness=thickness,
+                                rays=rays, lr=LR_PER_SIZE * size, seed=0)
+
+    job = CausticJob(make_designer, int(settings.steps), final_rays=rays, on_step=on_step)
+    return CausticRun(plane, frame, size, settings, target, what, material, stack, job)
+
+
+def caustic_progress():
+    """The running Design Caustic's progress line (for the panel), or None."""
+    return _active[0].job.progress() if _active else None
+
+
+def _redraw_3d_views(context):
+    for window in context.window_manager.windows:
+        for area in (window.screen.areas if window.screen is not None else ()):
+            if area.type == "VIEW_3D":
+                area.tag_redraw()
+
+
+class ODAK_OT_design_caustic(bpy.types.Operator):
+    """Design a caustic lens on the selected plane: a glass slab whose height-field face makes a beam along
+    the plane's local +Z axis draw the target picture on a receiver beyond it. Runs step by step, Blender
+    stays usable; Esc cancels"""
+
+    bl_idname = "odak.design_caustic"
+    bl_label = "Design Caustic"
+    bl_options = {"UNDO"}  # no redo panel: a redo would run the whole design again, blocking
+
+    __annotations__ = caustic_properties(operator=True)
+
+    def invoke(self, context, event):
+        settings = context.scene.odak_caustic
+        for name in CAUSTIC_FIELDS:  # what the caller did not give comes from the panel's settings
+            if not self.properties.is_property_set(name):
+                setattr(self, name, getattr(settings, name))
+        if context.window is None:  # no window to run in: to the end, here
+            return self.execute(context)
+        if _active:
+            return _fail(self, "a caustic design is running: wait for it or press Esc to cancel it")
+        try:
+            run = start_caustic(context, self)
+        except (CausticError, deps.MissingTorch) as error:
+            return _fail(self, str(error))
+        run.job.start()
+        _active.append(run)
+        self._run = run
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(POLL_SECONDS, window=context.window)
+        wm.modal_handler_add(self)
+        self._show(context)
+        return {"RUNNING_MODAL"}
+
+    def _show(self, context):
+        text = f"Design Caustic: {self._run.job.progress()}   Esc: cancel"
+        if context.workspace is not None:
+            context.workspace.status_text_set(text)
+        _redraw_3d_views(context)
+
+    def _stop(self, context):
+        if getattr(self, "_timer", None) is not None:
+            context.window_manager.event_timer_remove(self._timer)
+            self._timer = None
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+        if self._run in _active:
+            _active.remove(self._run)
+        _redraw_3d_views(context)
+
+    def modal(self, context, event):
+        run = self._run
+        if event.type == "ESC" and event.value == "PRESS":
+            run.job.cancel()
+            self._show(context)
+            return {"RUNNING_MODAL"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        if run.job.running:
+            self._show(context)
+            return {"PASS_THROUGH"}
+        self._stop(context)
+        status, level, message = run.conclude(context)
+        self.report({level}, message)
+        return status
+
+    def cancel(self, context):
+        """Blender ends the operator (a file is loaded, the window closes): stop the design, keep nothing."""
+        self._run.job.cancel()
+        self._stop(context)
+
+    def execute(self, context):
+        if _active:
+            return _fail(self, "a caustic design is running: wait for it or press Esc to cancel it")
+        try:
+            run = start_caustic(context, self)
+        except (CausticError, deps.MissingTorch) as error:
+            return _fail(self, str(error))
+        run.job.run()
+        status, level, message = run.conclude(context)
+        self.report({level}, message)
+        return status
+
+
 classes = (ODAK_OT_mark, ODAK_OT_add_source, ODAK_OT_add_glass_sphere, ODAK_OT_add_lens, ODAK_OT_add_mirror_plane,
-           ODAK_OT_add_detector, ODAK_OT_trace, ODAK_OT_clear_rays, ODAK_OT_render, ODAK_OT_check_torch)
+           ODAK_OT_add_detector, ODAK_OT_trace, ODAK_OT_clear_rays, ODAK_OT_render, ODAK_OT_check_torch,
+           ODAK_OT_design_caustic)

@@ -6,7 +6,7 @@ torch, search the paths without importing anything.
 import bpy
 import numpy as np
 
-from . import deps, glasses
+from . import deps, glasses, operators
 from .properties import SOURCE_KINDS
 
 LISTED = 12  # objects listed per section before "... and N more"
@@ -163,6 +163,32 @@ class ODAK_PT_elements(_OdakPanel, bpy.types.Panel):
                 else:
                     _glass_prop(row, obj.odak, "glass", text="")
         _list(layout, elements, row_of)
+        _draw_caustic(layout.box(), context)
+
+
+def _draw_caustic(box, context):
+    """The Caustic Lens box: the settings Design Caustic starts with, its button, or its progress."""
+    settings = context.scene.odak_caustic
+    box.label(text="Caustic Lens", icon="LIGHT_SUN")
+    box.prop(settings, "target")
+    if settings.target == "FILE":
+        box.prop(settings, "filepath")
+    column = box.column(align=True)
+    for name in ("resolution", "steps", "rays", "grid"):
+        column.prop(settings, name)
+    column = box.column(align=True)
+    column.prop(settings, "distance")
+    column.prop(settings, "thickness")
+    _glass_prop(box, settings, "glass")
+    progress = operators.caustic_progress()
+    if progress is not None:
+        box.label(text=progress, icon="TIME")
+        box.label(text="Esc cancels (nothing is added)", icon="CANCEL")
+        return
+    row = box.row()
+    row.scale_y = 1.3
+    row.operator("odak.design_caustic", icon="PLAY")
+    box.label(text="On the selected square plane; light along its +Z", icon="INFO")
 
 
 class ODAK_PT_detector(_OdakPanel, bpy.types.Panel):

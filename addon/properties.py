@@ -1,13 +1,13 @@
 """Settings saved with the .blend: `Object.odak` (what an object is to the tracer),
-`Object.odak_lens` (a lens's prescription, for objects made by Add Lens) and `Scene.odak` (how the
-scene is traced and drawn)."""
+`Object.odak_lens` (a lens's prescription, for objects made by Add Lens), `Scene.odak` (how the
+scene is traced and drawn) and `Scene.odak_caustic` (what Design Caustic starts with)."""
 import math
 
 import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
                        IntVectorProperty, PointerProperty, StringProperty)
 
-from . import glasses
+from . import deps, glasses
 
 
 def search_glasses(self, context, edit_text):
@@ -16,12 +16,13 @@ def search_glasses(self, context, edit_text):
     return glasses.search(edit_text)
 
 
-def glass_property(name="Glass", default="N-BK7", description="Catalogue glass inside the element"):
+def glass_property(name="Glass", default="N-BK7", description="Catalogue glass inside the element", options=None):
     """A glass name: type to search the catalogue (name, maker, n_d, V_d; names that begin with the
     text first). Any text is kept (a search that has to match would run on every redraw); the panel
     marks a name the catalogue lacks, and the trace refuses it with the core's close matches."""
     return StringProperty(name=name, default=default, search=search_glasses, search_options={"SUGGESTION"},
-                          description=description + " (type to search the SCHOTT, OHARA and CDGM catalogues)")
+                          description=description + " (type to search the SCHOTT, OHARA and CDGM catalogues)",
+                          **({} if options is None else {"options": options}))
 
 
 ROLES = (
@@ -179,7 +180,57 @@ class OdakLensSettings(bpy.types.PropertyGroup):
         return [self.glass_1] + ([self.glass_2] if self.cemented else [])
 
 
-classes = (OdakObjectSettings, OdakLensSettings, OdakSceneSettings)
+# ------------------------------------------------------------------ caustic design (Design Caustic)
+# The built-in targets of odak_blender.caustic_targets (read without torch: that module needs numpy only).
+CAUSTIC_BUILTINS = tuple(deps.vendored("odak_blender.caustic_targets").BUILTIN.items())
+CAUSTIC_TARGETS = (("FILE", "Image File", "The picture in the image file chosen below"),) + tuple(
+    (name, name.capitalize(), f"Built-in target: {what}") for name, (what, _) in CAUSTIC_BUILTINS)
+# The core's proportions (core.caustic: a 50 mm lens, receiver 300 mm away, 5 mm thick) for Blender's
+# default 2 m plane; lengths are the scene's (the design has no scale of its own).
+CAUSTIC_DEFAULTS = dict(target="FILE", filepath="", resolution=128, steps=50, rays=50_000, grid=64, distance=12.0,
+                        thickness=0.2, glass="N-BK7")
+
+
+def caustic_properties(operator=False):
+    """The settings of a caustic design, as annotations: shared by `Scene.odak_caustic` (what the panel
+    shows and the button starts with) and the Design Caustic operator (`operator`: not remembered
+    between calls; what is not given comes from the scene's settings when it is invoked)."""
+    skip = {"SKIP_SAVE"} if operator else set()
+    d = CAUSTIC_DEFAULTS
+    return {
+        "target": EnumProperty(name="Target", items=CAUSTIC_TARGETS, default=d["target"], options=skip,
+                               description="The picture the lens's light draws: an image file or a built-in one"),
+        "filepath": StringProperty(name="Image", default=d["filepath"], subtype="FILE_PATH",
+                                   options=skip | PATH_OPTIONS,
+                                   description="Image file of the target (PNG, JPEG, ...: its luminance, the central "
+                                               "square)"),
+        "resolution": IntProperty(name="Resolution", default=d["resolution"], min=8, soft_max=512, options=skip,
+                                  description="Pixels along each side of the target and of the receiver's image"),
+        "steps": IntProperty(name="Steps", default=d["steps"], min=0, soft_max=1000, options=skip,
+                             description="Adam steps through the refracting trace after the optimal-transport "
+                                         "start (0: the start alone)"),
+        "rays": IntProperty(name="Rays per Step", default=d["rays"], min=1, soft_max=1_000_000, options=skip,
+                            description="Rays traced in each step (fresh, jittered); the final image uses as many"),
+        "grid": IntProperty(name="Grid", default=d["grid"], min=4, soft_max=256, options=skip,
+                            description="Control heights along each side of the height-field face"),
+        "distance": FloatProperty(name="Distance", default=d["distance"], min=0.0, soft_max=100.0, precision=4,
+                                  subtype="DISTANCE", options=skip,
+                                  description="From the plane to the receiver along the plane's local +Z axis"),
+        "thickness": FloatProperty(name="Thickness", default=d["thickness"], min=0.0, soft_max=10.0, precision=4,
+                                   subtype="DISTANCE", options=skip,
+                                   description="The slab's thinnest: its flat entry face lies this far below the "
+                                               "plane"),
+        "glass": glass_property(default=d["glass"], description="Catalogue glass of the lens", options=skip),
+    }
+
+
+class OdakCausticSettings(bpy.types.PropertyGroup):
+    """What Design Caustic starts with (the panel's Caustic Lens box)."""
+
+    __annotations__ = caustic_properties()
+
+
+classes = (OdakObjectSettings, OdakLensSettings, OdakSceneSettings, OdakCausticSettings)
 
 
 def register():
@@ -188,9 +239,11 @@ def register():
     bpy.types.Object.odak = PointerProperty(type=OdakObjectSettings, name="Odak")
     bpy.types.Object.odak_lens = PointerProperty(type=OdakLensSettings, name="Odak Lens")
     bpy.types.Scene.odak = PointerProperty(type=OdakSceneSettings, name="Odak")
+    bpy.types.Scene.odak_caustic = PointerProperty(type=OdakCausticSettings, name="Odak Caustic")
 
 
 def unregister():
+    del bpy.types.Scene.odak_caustic
     del bpy.types.Scene.odak
     del bpy.types.Object.odak_lens
     del bpy.types.Object.odak

@@ -15,19 +15,19 @@ Method, in two stages (after Schwartzburg, Testuz, Tagliasacchi and Pauly, "High
 computational caustic design", SIGGRAPH 2014: an optimal-transport map first, then a
 refinement of the surface against the simulated light):
 
-1. `transport_heights`: a transport map T from the uniform beam to the target density is
-   found by sliced matching of particles (the "iterative distribution transfer" of Pitie,
-   Kokaram and Dahyot 2005, Bonneel et al.'s sliced Wasserstein flow): uniform source
-   particles are moved, along random pairs of orthogonal directions, by the 1-D optimal
-   transport (sorted order to sorted order) between their projections and those of
-   samples of the target. The moved particles give T(x) on a fine grid. For small angles a
-   ray leaving the face with slope grad h is turned by (n - 1) grad h, so the exit face
-   must have grad h(x) = (T(x) - x) / (distance (n - 1)); that gradient field is integrated
-   to heights by a least-squares Poisson solve (Neumann boundary, solved exactly in the
-   eigenbasis of the 1-D path Laplacians, i.e. the DCT-II), which also removes the map's
-   curl (sliced matching is not exactly a gradient map; the least-squares projection gives
-   the nearest one). This handles targets with black regions, which a linearised
-   Monge-Ampere (Poisson on the density difference) does not, and costs about a second.
+1. `transport_heights`: the optimal transport map T from the uniform beam to the target
+   density (squared distance cost) by entropic optimal transport on grids, coarse to fine
+   (`transport_map`: Sinkhorn's iterations in the log domain with the separable kernel and
+   eps scaling; about 10 s at 128 x 128 on two cores). T is the gradient of a convex
+   potential (Brenier), so it is a map a refracting face can make. For small angles a ray
+   leaving the face with slope grad h is turned by (n - 1) grad h, so the exit face must
+   have grad h(x) = (T(x) - x) / (distance (n - 1)); that gradient field is integrated to
+   heights by a least-squares Poisson solve (Neumann boundary, solved exactly in the
+   eigenbasis of the 1-D path Laplacians, i.e. the DCT-II). This handles targets with
+   black regions, which a linearised Monge-Ampere (Poisson on the density difference)
+   does not. (An earlier version matched particles by sliced 1-D transport, Pitie et al.
+   2005; its map is not a gradient map, and the curl that the Poisson solve dropped left
+   the cameraman's outline swollen: SSIM 0.45 against 0.60 with this map, 800,000 rays.)
    The control heights are set to the integrated heights at the nodes (the B-spline
    smooths them slightly; stage 2 corrects what remains).
 2. Adam on the control heights through the real refracting trace (`core.tracer.trace`
@@ -57,7 +57,9 @@ from .scene import Scene, trace
 from .surfaces.heightfield import Heightfield, extend
 
 D_LINE = 587.5618  # nm, the helium d line: the design wavelength
-SLICED_ITERATIONS = 300  # pairs of orthogonal directions in the sliced matching
+LR_PIXELS = 0.1  # Adam's step, in pixels of light moved on the receiver (the default lr)
+AVERAGE = 0.9  # the weight of the running average of the heights (about 10 steps)
+TRANSPORT_RESOLUTION = 128  # the transport map's finest grid (m x m source cells and target cells)
 BLUR_SIGMA = 0.7  # pixels, the loss's Gaussian blur
 
 
@@ -118,38 +120,77 @@ def design_rays(m, size, thickness, dtype=torch.float64, device="cpu", generator
                 power=torch.full((n,), 1.0 / n, dtype=dtype, device=device))
 
 
-def _sample_target(target, receiver, count, generator):
-    """`count` points `[count, 2]` (x, y in mm) distributed as the target's density: pixels
-    by stratified inverse-CDF sampling in raster order, a uniform jitter inside each pixel."""
+def _soft_min(potential, log_weight, cost_rows, cost_columns, eps):
+    """-eps log sum_j exp(potential_j / eps + log_weight_j - c(i, j) / eps) for every point i of
+    an m x m grid, j over the other m x m grid, the cost separable into rows and columns
+    (c = cost_rows[i_r, j_r] + cost_columns[i_c, j_c]): two log-sum-exps over m^3 terms."""
+    a = potential / eps + log_weight
+    b = torch.logsumexp(a.unsqueeze(0) - (cost_columns / eps).unsqueeze(1), dim=2)  # [i_c, j_r]
+    return -eps * torch.logsumexp(b.unsqueeze(0) - (cost_rows / eps).unsqueeze(1), dim=2)
+
+
+def transport_map(target, size, receiver=None, resolution=TRANSPORT_RESOLUTION, iterations=8, shrink=0.5):
+    """The optimal transport map (squared distance cost) from the uniform beam over the `size`
+    square to the density `target` `[H, W]` over the `receiver` square (row 0 the +y edge).
+
+    Entropic optimal transport by Sinkhorn's iterations in the log domain (Cuturi 2013), on
+    grids: the squared distance is separable, so one iteration is two log-sum-exps over m^3
+    terms instead of m^4 (the "convolutional" form of Solomon et al. 2015). Coarse to fine:
+    from 32 x 32 up to `resolution` x `resolution` (both grids, the target averaged over
+    cells), the potentials carried up bilinearly and the blur eps halved `iterations`
+    sweeps at a time (eps scaling, Schmitzer 2019) from (side / 2)^2 down to a quarter of a
+    finest cell squared. The map is the plan's barycentre, T(x_i) = sum_j pi_ij y_j / mu_i:
+    a gradient map (Brenier) up to the blur, so the heights integrate it without a curl
+    left over. Returns `(x, tx, ty)`: the m source cell centres along either axis (mm,
+    rising; row r of the source grid lies at y = x[r]) and the map's receiver coordinates
+    `[m, m]` (mm) of every source cell."""
+    receiver = size if receiver is None else receiver
+    target = torch.as_tensor(target, dtype=torch.float64).cpu()
     H, W = target.shape
-    cdf = torch.cumsum(target.reshape(-1), 0)
-    cdf = cdf / cdf[-1]
-    u = (torch.arange(count, dtype=cdf.dtype) + torch.rand(count, generator=generator, dtype=cdf.dtype)) / count
-    pixel = torch.searchsorted(cdf, u.clamp(max=float(cdf[-1]) * (1 - 1e-15))).clamp(max=H * W - 1)
-    r, c = pixel // W, pixel % W
-    jx = torch.rand(count, generator=generator, dtype=cdf.dtype)
-    jy = torch.rand(count, generator=generator, dtype=cdf.dtype)
-    x = ((c + jx) / W - 0.5) * receiver
-    y = (0.5 - (r + jy) / H) * receiver
-    return torch.stack((x, y), 1)
+    finest = max(min(int(resolution), H, W), 2)
+    scales = [finest]
+    while scales[-1] > 32:
+        scales.append(scales[-1] // 2)
+    scales = scales[::-1]
+    eps = (max(size, receiver) / 2) ** 2
+    f = g = None
+    for k, m in enumerate(scales):
+        nu = torch.nn.functional.interpolate(target[None, None], size=(m, m), mode="area")[0, 0].clamp(min=0.0)
+        nu = nu / nu.sum()
+        log_nu = torch.where(nu > 0, torch.log(nu.clamp(min=1e-300)), torch.full_like(nu, -math.inf))
+        log_mu = torch.full((m, m), -2.0 * math.log(m), dtype=torch.float64)
+        x = ((torch.arange(m, dtype=torch.float64) + 0.5) / m - 0.5) * size
+        yx = x * (receiver / size)  # receiver columns run along +x
+        yy = -yx  # receiver rows run down from +y
+        cost_columns = 0.5 * (x.view(-1, 1) - yx.view(1, -1)) ** 2
+        cost_rows = 0.5 * (x.view(-1, 1) - yy.view(1, -1)) ** 2
+        if f is None:
+            f = torch.zeros((m, m), dtype=torch.float64)
+            g = torch.zeros((m, m), dtype=torch.float64)
+        else:
+            f, g = (torch.nn.functional.interpolate(p[None, None], size=(m, m), mode="bilinear", align_corners=False)[0, 0]
+                    for p in (f, g))
+        last = (receiver / m) ** 2 / (4.0 if k == len(scales) - 1 else 1.0)
+        while True:
+            for _ in range(iterations):
+                f = _soft_min(g, log_nu, cost_rows, cost_columns, eps)
+                g = _soft_min(f, log_mu, cost_rows.T, cost_columns.T, eps)
+            if eps <= last:
+                break
+            eps = max(eps * shrink, last)
+    f = _soft_min(g, log_nu, cost_rows, cost_columns, eps)
+    a = g / eps + log_nu
 
+    def moment(row_weight, column_weight):  # sum_j pi_ij w_j / mu_i for positive separable weights w
+        b = a + torch.log(row_weight).view(-1, 1) + torch.log(column_weight).view(1, -1)
+        b = torch.logsumexp(b.unsqueeze(0) - (cost_columns / eps).unsqueeze(1), dim=2)
+        return torch.exp(torch.logsumexp(b.unsqueeze(0) - (cost_rows / eps).unsqueeze(1), dim=2) + f / eps)
 
-def sliced_transport(source, target_points, iterations=SLICED_ITERATIONS, generator=None):
-    """Move `source` particles `[N, 2]` onto the distribution of `target_points` `[N, 2]` by
-    sliced matching: per iteration a random pair of orthogonal directions, along each the
-    particles move by the 1-D optimal transport of their projections (the k-th smallest to
-    the k-th smallest target projection). Returns the moved particles `[N, 2]`."""
-    x = source.clone()
-    for _ in range(iterations):
-        a = float(torch.rand((), generator=generator, dtype=torch.float64)) * math.pi
-        for theta in (a, a + math.pi / 2):
-            e = torch.tensor((math.cos(theta), math.sin(theta)), dtype=x.dtype)
-            px, py = x @ e, target_points @ e
-            order = torch.argsort(px)
-            move = torch.empty_like(px)
-            move[order] = torch.sort(py).values - px[order]
-            x = x + move.unsqueeze(1) * e
-    return x
+    one = torch.ones(m, dtype=torch.float64)
+    mass = moment(one, one)
+    tx = moment(one, yx + receiver) / mass - receiver  # shifted to positive weights and back
+    ty = moment(yy + receiver, one) / mass - receiver
+    return x, tx, ty
 
 
 def _path_laplacian_basis(n, dtype):
@@ -184,22 +225,16 @@ def integrate_gradient(gx, gy, spacing):
     return Qy @ h @ Qx.T
 
 
-def transport_heights(target, size, distance, grid, index, receiver=None, particles=None, generator=None,
-                      iterations=SLICED_ITERATIONS):
-    """Stage 1 (module notes): control heights `[grid, grid]` (float64) of an exit
-    face that sends the uniform beam over the `size` square to the target's density (`target`
-    `[H, W]`, unit sum) on a `receiver` square (default `size`) `distance` beyond, for glass
-    of index `index`, in the small-angle approximation. Also returns the map's source and
-    image particles. The heights are shifted so that the extended control net's lowest node is at 0."""
+def transport_heights(target, size, distance, grid, index, receiver=None, resolution=TRANSPORT_RESOLUTION):
+    """Stage 1 (module notes): control heights `[grid, grid]` (float64) of an exit face that
+    sends the uniform beam over the `size` square to the target's density (`target` `[H, W]`)
+    on a `receiver` square (default `size`) `distance` beyond, for glass of index `index`, in
+    the small-angle approximation, from `transport_map` at `resolution`. The heights are
+    shifted so that the extended control net's lowest node is at 0."""
     receiver = size if receiver is None else receiver
-    target = target.to(torch.float64)
-    k = particles or max(4 * grid, 2 * max(target.shape))
-    c = ((torch.arange(k, dtype=torch.float64) + 0.5) / k - 0.5) * size
-    X = torch.stack(torch.meshgrid(c, c, indexing="xy"), -1).reshape(-1, 2)  # row j: y = c[j]
-    Y = _sample_target(target, receiver, X.shape[0], generator)
-    TX = sliced_transport(X, Y, iterations, generator)
-    slope = ((TX - X) / (distance * (index - 1.0))).reshape(k, k, 2).permute(2, 0, 1)  # [2, k (y), k (x)]
-    # The slopes at the control nodes (x_i = -w/2 + i w / (grid - 1)), bilinear on the fine grid.
+    x, tx, ty = transport_map(target, size, receiver, resolution)
+    slope = torch.stack((tx - x.view(1, -1), ty - x.view(-1, 1))) / (distance * (index - 1.0))  # [2, m (y), m (x)]
+    # The slopes at the control nodes (x_i = -w/2 + i w / (grid - 1)), bilinear on the map's grid.
     nodes = torch.linspace(-1.0, 1.0, grid, dtype=torch.float64)
     gy_, gx_ = torch.meshgrid(nodes, nodes, indexing="ij")
     where = torch.stack((gx_, gy_), -1).unsqueeze(0)  # grid_sample's (x, y); y = -1 is row 0 = the -y edge here
@@ -207,7 +242,7 @@ def transport_heights(target, size, distance, grid, index, receiver=None, partic
                                                align_corners=False)[0]
     spacing = size / (grid - 1)
     h = integrate_gradient(at_nodes[0], at_nodes[1], (spacing, spacing))
-    return h - extend(h).min(), X, TX
+    return h - extend(h).min()
 
 
 def _gaussian_blur(image, sigma=BLUR_SIGMA):
@@ -244,8 +279,8 @@ class Designer:
     """
 
     def __init__(self, target, size=50.0, distance=300.0, grid=64, glass="N-BK7", thickness=5.0, rays=200_000,
-                 lr=2e-3, smoothness=1e-4, seed=0, init="transport", dtype=torch.float64, receiver=None,
-                 blur=BLUR_SIGMA, wavelength=D_LINE, device="cpu", initial_rays=None):
+                 lr=None, smoothness=1e-4, seed=0, init="transport", dtype=torch.float64, receiver=None,
+                 blur=BLUR_SIGMA, wavelength=D_LINE, device="cpu", initial_rays=None, steps=None, average=AVERAGE):
         self.clock = time.perf_counter()
         if init not in ("transport", "flat"):
             raise ValueError(f"init: expected 'transport' or 'flat', got {init!r}")
@@ -267,8 +302,7 @@ class Designer:
         self.resolution = (W, H)
         self.generator = torch.Generator().manual_seed(int(seed))
         if init == "transport":
-            h0, _, _ = transport_heights(self.target.cpu(), self.size, self.distance, grid, self.index, self.receiver,
-                                         generator=self.generator)
+            h0 = transport_heights(self.target.cpu(), self.size, self.distance, grid, self.index, self.receiver)
         else:
             h0 = torch.zeros((grid, grid), dtype=torch.float64)
         self.initial_heights = h0.to(dtype=dtype, device=device)
@@ -280,7 +314,11 @@ class Designer:
         self.initial_image = None
         if init == "transport":
             self.initial_image = self.trace(self.initial_heights, initial_rays or rays).image
-        self.optimizer = torch.optim.Adam([self.heights], lr=lr)
+        if lr is None:  # a step of the heights that moves light by LR_PIXELS of a pixel on the receiver
+            lr = LR_PIXELS * (self.receiver / max(H, W)) * spacing / (self.distance * (self.index - 1.0))
+        self.lr, self.steps, self.average = float(lr), steps, average
+        self.optimizer = torch.optim.Adam([self.heights], lr=self.lr)
+        self.averaged = self.heights.detach().clone()
         self.losses = []
         self.image = self.initial_image
 
@@ -295,6 +333,10 @@ class Designer:
     def step(self):
         """One Adam step on fresh jittered rays; returns its loss."""
         heights = self.heights
+        if self.steps:  # cosine decay to a tenth over the planned steps: the last steps average the ray noise out
+            done = min(len(self.losses) / max(self.steps - 1, 1), 1.0)
+            for group in self.optimizer.param_groups:
+                group["lr"] = self.lr * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * done)))
         self.optimizer.zero_grad(set_to_none=True)
         _, scene = make_scene(heights, self.size, self.distance, self.thickness, self.material, self.resolution,
                               self.receiver)
@@ -310,6 +352,9 @@ class Designer:
         self.optimizer.step()
         with torch.no_grad():  # the lowest node of the extended net stays at z = 0: the slab stays closed
             heights -= extend(heights).min()
+            # the design is the running average of the iterates (Polyak-Ruppert, exponential)
+            self.averaged.mul_(self.average).add_(heights, alpha=1.0 - self.average)
+            self.averaged -= extend(self.averaged).min()
         self.image = image.detach()
         self.losses.append(float(loss.detach()))
         return self.losses[-1]
@@ -317,7 +362,7 @@ class Designer:
     def finish(self, final_rays=None):
         """The `Design` of the current heights, its image an independent trace with `final_rays`
         (default: the rays per step) fresh rays."""
-        final = self.heights.detach().clone()
+        final = (self.averaged if self.losses else self.heights).detach().clone()
         surface, scene = make_scene(final, self.size, self.distance, self.thickness, self.material, self.resolution,
                                     self.receiver)
         result = self.trace(final, final_rays or self.rays)
@@ -326,7 +371,7 @@ class Designer:
 
 
 def design(target, size=50.0, distance=300.0, grid=64, glass="N-BK7", thickness=5.0, rays=200_000, steps=200,
-           lr=2e-3, smoothness=1e-4, seed=0, init="transport", progress=None, dtype=torch.float64, receiver=None,
+           lr=None, smoothness=1e-4, seed=0, init="transport", progress=None, dtype=torch.float64, receiver=None,
            blur=BLUR_SIGMA, wavelength=D_LINE, final_rays=None, device="cpu"):
     """Design a caustic slab whose exit face draws `target` (module notes for geometry and method).
 
@@ -347,7 +392,7 @@ def design(target, size=50.0, distance=300.0, grid=64, glass="N-BK7", thickness=
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
         raise ValueError(f"steps: expected an integer >= 0, got {steps!r}")
     designer = Designer(target, size, distance, grid, glass, thickness, rays, lr, smoothness, seed, init, dtype,
-                        receiver, blur, wavelength, device, initial_rays=final_rays)
+                        receiver, blur, wavelength, device, initial_rays=final_rays, steps=steps)
     for step in range(steps):
         loss = designer.step()
         if progress is not None:

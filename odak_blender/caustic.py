@@ -27,7 +27,8 @@ from core.tools import save_image, write_atomic
 from .caustic_targets import load_target
 from .pipeline import Interrupts, OutputSet, _sigint_noted
 
-OUTPUTS = ("heights.npy", "lens.obj", "caustic.png", "target.png", "caustic.toml", "summary.json")
+OUTPUTS = ("heights.npy", "lens.obj", "caustic.png", "target.png", "convergence.png", "caustic.toml", "scene.blend",
+           "summary.json")
 
 
 def obj_text(tessellation):
@@ -51,12 +52,26 @@ def obj_text(tessellation):
 
 
 def scene_text(size, distance, thickness, glass, receiver, resolution, rays, wavelength):
-    """The designed system as a scene file (SCENES.md): the beam, the slab, the receiver."""
+    """The designed system as a scene file (SCENES.md): the beam, the slab, the receiver; for
+    `render`, a camera, a sun, a bench under the system and the [render] settings.
+
+    The camera looks from beyond the receiver, above and to the side (a three-quarter view),
+    so that the receiver's image is seen from the side its normal points to (as the design
+    reads: row 0 the +y edge, columns along +x) with the slab behind it; its pose scales with
+    `distance` (the framing stays the same), the bench and the drawn rays with the lens's
+    size. The bench is a grey absorber below the beam and the receiver: no ray of the design
+    reaches it (the trace is the same without it); it gives the glass and its shadow
+    something to be seen against."""
     w, h = resolution
+    side = max(size, receiver)
+    bench_y = -1.2 * side  # well below the slab and the receiver (their lower edges at -side / 2)
     return f"""# A caustic slab designed by `python -m odak_blender caustic`: trace it with
 #   python -m odak_blender trace caustic.toml --rays N
+# or see it in Blender (render.png, scene.blend) with
+#   python -m odak_blender render caustic.toml
 [scene]
 name = "caustic"
+fresnel = true  # Fresnel reflection at both faces: the full physics (the design itself leaves it out)
 
 [[source]]
 type = "collimated"
@@ -79,77 +94,183 @@ size = [{size:.9g}, {size:.9g}]
 heights = "heights.npy"
 thickness = {thickness:.9g}
 
+[[element]]  # a bench under the system, for the render: no ray of the beam reaches it
+name = "bench"
+material = "absorber"
+shape = "rectangle"
+center = [0.0, {bench_y:.9g}, {0.5 * distance:.9g}]
+normal = [0.0, 1.0, 0.0]
+up = [0.0, 0.0, 1.0]
+size = [{12.0 * side:.9g}, {3.0 * distance:.9g}]
+color = [0.4, 0.4, 0.4]
+
 [detector]
 center = [0.0, 0.0, {distance:.9g}]
 normal = [0.0, 0.0, 1.0]
 up = [0.0, 1.0, 0.0]
 size = [{receiver:.9g}, {receiver:.9g}]
 resolution = [{w}, {h}]
+
+[camera]  # beyond the receiver, above and to the side: its image as designed, the slab behind it
+position = [{0.53 * distance:.9g}, {0.47 * distance:.9g}, {2.07 * distance:.9g}]
+look_at = [0.0, {-0.1 * side:.9g}, {0.5 * distance:.9g}]
+up = [0.0, 1.0, 0.0]
+fov = 40.0
+resolution = [640, 480]
+
+[[light]]
+type = "sun"
+position = [0.5, 1.0, 0.3]
+power = 2.5
+
+[render]
+samples = 32
+draw_rays = 24
+ray_radius = {0.002 * side:.9g}
+world_up = [0.0, 1.0, 0.0]
 """
 
 
 def figures(image, target):
-    """SSIM and PSNR (scikit-image's) of the caustic against the target, both scaled to peak 1."""
+    """SSIM and PSNR (scikit-image's) of the caustic against the target (luminance in [0, 1]),
+    the caustic normalised to the target's power: a lens moves light, it cannot make any, so
+    the two pictures are compared at equal total power (no clipping)."""
     from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
-    a = image / image.max() if image.max() > 0 else image
-    b = target / target.max()
-    return {"ssim": float(structural_similarity(a, b, data_range=1.0)),
-            "psnr_db": float(peak_signal_noise_ratio(b, a, data_range=1.0))}
+    image = np.asarray(image, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    total = image.sum()
+    a = image * (target.sum() / total) if total > 0 else image
+    return {"ssim": float(structural_similarity(a, target, data_range=1.0)),
+            "psnr_db": float(peak_signal_noise_ratio(target, a, data_range=1.0))}
+
+
+def retrace(toml, rays, seed=1):
+    """The bar's independent check: `toml` (the written caustic.toml) loaded and traced by the
+    general tracer with `rays` rays on the source's own grid (positions the design never
+    used), Fresnel reflection at both faces on; returns the `Result`."""
+    from core.scene import trace
+    from core.scene_file import load_scene
+
+    scene = load_scene(toml)  # fresnel = true in the file
+    scene.seed = seed
+    for source in scene.sources:
+        source.set_count(rays)
+    return trace(scene, dtype=torch.float64)
+
+
+def convergence_png(path, losses, ssims, checked=None, start=None):
+    """Loss (log scale) and SSIM against step (matplotlib, Agg), written atomically; `checked`:
+    the independent re-trace's SSIM, drawn as a point after the last step; `start`: the SSIM
+    of the transport start (step 0)."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(6.4, 3.6), dpi=100)
+    left = figure.add_subplot(1, 1, 1)
+    steps = np.arange(1, len(losses) + 1)
+    left.semilogy(steps, losses, color="tab:blue", linewidth=1.2)
+    left.set_xlabel("Adam step")
+    left.set_ylabel("loss", color="tab:blue")
+    right = left.twinx()
+    if start is not None:
+        right.plot(np.arange(0, len(ssims) + 1), [start, *ssims], color="tab:orange", linewidth=1.2,
+                   label="SSIM of the step's trace (0: the transport start)")
+    else:
+        right.plot(steps, ssims, color="tab:orange", linewidth=1.2, label="SSIM of the step's trace")
+    if checked is not None:
+        right.plot([len(losses)], [checked], "o", color="tab:red", label=f"independent re-trace: {checked:.3f}")
+    right.set_ylabel("SSIM", color="tab:orange")
+    right.set_ylim(0.0, 1.0)
+    right.legend(loc="lower right", fontsize=8)
+    left.set_title("caustic design: convergence", fontsize=10)
+    figure.tight_layout()
+    data = io.BytesIO()
+    figure.savefig(data, format="png")
+    write_atomic(path, data.getvalue())
 
 
 def run(target, out="caustic", size=256, steps=200, rays=200_000, grid=64, lens_size=50.0, distance=300.0,
-        glass="N-BK7", thickness=5.0, seed=0, quiet=False, exit_on_interrupt=False):
+        glass="N-BK7", thickness=5.0, seed=0, init="transport", quiet=False, exit_on_interrupt=False, blend=True):
     """Design, then write the outputs (module notes); returns the summary dict."""
     from core import caustic
 
     picture = load_target(target, size)  # a bad target fails here, before any output
-    outputs = OutputSet(out, OUTPUTS)
+    names = OUTPUTS if blend else tuple(name for name in OUTPUTS if name != "scene.blend")
+    outputs = OutputSet(out, names)
     try:
         outputs.open()
         with Interrupts(outputs, exit_now=exit_on_interrupt) as interrupts:
             clock = time.perf_counter()
-
-            def progress(step, total, loss):
+            designer = caustic.Designer(picture, size=lens_size, distance=distance, grid=grid, glass=glass,
+                                        thickness=thickness, rays=rays, seed=seed, init=init)
+            ssims = []
+            start = None if designer.initial_image is None else figures(designer.initial_image.cpu().numpy(),
+                                                                        picture)["ssim"]
+            started = time.perf_counter()
+            for step in range(steps):
+                interrupts.check()
+                loss = designer.step()
+                ssims.append(figures(designer.image.cpu().numpy(), picture)["ssim"])
                 if not quiet:
-                    spent = time.perf_counter() - clock
-                    left = spent / step * (total - step)
-                    print(f"\r  step {step}/{total}  loss {loss:.4g}  {left:.0f} s left", end="", flush=True)
-
-            result = caustic.design(picture, size=lens_size, distance=distance, grid=grid, glass=glass,
-                                    thickness=thickness, rays=rays, steps=steps, seed=seed, progress=progress)
+                    left = (time.perf_counter() - started) / (step + 1) * (steps - step - 1)
+                    print(f"\r  step {step + 1}/{steps}  loss {loss:.4g}  SSIM {ssims[-1]:.3f}  {left:.0f} s left ",
+                          end="", flush=True)
             if not quiet and steps:
                 print()
             interrupts.check()
+            result = designer.finish()
+            design_seconds = time.perf_counter() - clock
             image = result.image.detach().double().cpu().numpy()
             heights = result.heights.detach().double().cpu().numpy()
             np.save(outputs.path("heights.npy"), heights)
             write_atomic(outputs.path("lens.obj"), obj_text(result.surface.tessellate()).encode())
-            save_image(outputs.path("caustic.png"), torch.from_numpy(image / max(image.max(), 1e-300)), cmin=0.0, cmax=1.0)
             save_image(outputs.path("target.png"), torch.from_numpy(picture), cmin=0.0, cmax=1.0)
             write_atomic(outputs.path("caustic.toml"), scene_text(lens_size, distance, thickness, glass, lens_size,
                                                                  (size, size), rays, result.wavelength).encode())
+            check_clock = time.perf_counter()
+            checked = retrace(outputs.path("caustic.toml"), 4 * rays, seed=seed + 1)
+            check_seconds = time.perf_counter() - check_clock
+            caustic_image = checked.image.detach().double().cpu().numpy()
+            save_image(outputs.path("caustic.png"),
+                       torch.from_numpy(caustic_image / max(caustic_image.max(), 1e-300)), cmin=0.0, cmax=1.0)
+            check = figures(caustic_image, picture)
+            convergence_png(outputs.path("convergence.png"), result.losses, ssims, check["ssim"], start)
+            if blend:
+                from .caustic_render import write_blend
+                write_blend(outputs.path("caustic.toml"), checked, outputs.path("scene.blend"))
             slope_x, slope_y = np.gradient(heights, lens_size / (grid - 1))
             summary = {"target": str(target), "size_px": size, "steps": steps, "rays_per_step": rays, "grid": grid,
-                       "lens_size_mm": lens_size, "distance_mm": distance, "glass": glass,
-                       "seconds": result.seconds, **figures(image, picture),
+                       "init": init, "lens_size_mm": lens_size, "distance_mm": distance, "glass": glass,
+                       "seconds": time.perf_counter() - clock, "design_seconds": design_seconds,
+                       **check,
+                       "check": {"what": "caustic.toml re-traced by the general tracer: 4x the rays, on the "
+                                         "source's grid (positions the design never used), Fresnel on",
+                                 "rays": 4 * rays, "fresnel": True, "seconds": check_seconds,
+                                 "detected_power": float(caustic_image.sum())},
+                       "design_trace": {**figures(image, picture), "rays": rays, "fresnel": False},
                        "thickness_mm": {"min": thickness, "max": thickness + float(heights.max() - heights.min())},
                        "steepest_slope_deg": math.degrees(math.atan(float(np.hypot(slope_x, slope_y).max()))),
                        "loss": {"first": result.losses[0] if result.losses else None,
                                 "last": result.losses[-1] if result.losses else None},
+                       "ssim_start": start, "ssim_per_step": ssims,
                        "detected_power": float(image.sum()), "stats": result.stats,
-                       "outputs": {name: outputs.final(name) for name in OUTPUTS}}
+                       "outputs": {name: outputs.final(name) for name in names}}
             write_atomic(outputs.path("summary.json"), json.dumps(summary, indent=2).encode())
             with _sigint_noted():
-                outputs.commit(set(OUTPUTS))
+                outputs.commit(set(names))
                 outputs.close(ok=True)
     except BaseException:
         outputs.close(ok=False)
         raise
     if not quiet:
-        print(f"SSIM {summary['ssim']:.3f}, PSNR {summary['psnr_db']:.1f} dB, {summary['seconds']:.1f} s; "
-              f"thickness {summary['thickness_mm']['min']:.3g} to {summary['thickness_mm']['max']:.3g} mm, "
-              f"steepest slope {summary['steepest_slope_deg']:.2f} deg")
-        for name in OUTPUTS:
-            print(f"  {name:<13} {summary['outputs'][name]}")
+        print(f"SSIM {summary['ssim']:.3f}, PSNR {summary['psnr_db']:.1f} dB (caustic.toml re-traced, {4 * rays} rays, "
+              f"Fresnel on), {summary['seconds']:.1f} s; thickness {summary['thickness_mm']['min']:.3g} to "
+              f"{summary['thickness_mm']['max']:.3g} mm, steepest slope {summary['steepest_slope_deg']:.2f} deg")
+        for name in names:
+            print(f"  {name:<15} {summary['outputs'][name]}")
     return summary

@@ -27,8 +27,9 @@ SCENE_DEFAULTS = {
     "last_image_power": 0.0, "last_seconds": 0.0, "last_total_seconds": 0.0, "last_report": "",
 }
 OPERATORS = ("mark", "add_source", "add_glass_sphere", "add_lens", "add_mirror_plane", "add_detector", "trace", "clear_rays",
-             "render", "check_torch")
-CHANGES_SCENE = ("mark", "add_source", "add_glass_sphere", "add_lens", "add_mirror_plane", "add_detector", "trace", "clear_rays")
+             "render", "check_torch", "design_caustic")
+CHANGES_SCENE = ("mark", "add_source", "add_glass_sphere", "add_lens", "add_mirror_plane", "add_detector", "trace", "clear_rays",
+                 "design_caustic")
 PANELS = ("ODAK_PT_object", "ODAK_PT_sources", "ODAK_PT_elements", "ODAK_PT_detector", "ODAK_PT_tracing")
 
 

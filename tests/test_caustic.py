@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from core.caustic import (D_LINE, design, design_rays, image_figures, integrate_gradient, make_scene,
-                          sliced_transport)
+                          transport_map)
 from core.materials import glass
 from core.scene import trace
 
@@ -37,20 +37,24 @@ def test_integrate_gradient_recovers_a_quadratic():
     assert float(((out - out.mean()) - (h - h.mean())).abs().max()) <= 1e-12
 
 
-def test_sliced_transport_moves_a_square_onto_a_square():
-    """Uniform particles over [-1, 1]^2 onto samples of [0.2, 0.6] x [-0.5, -0.1]: every moved
-    particle lies in (or within a little of) the target square, and the map is close to the
-    affine optimal one x -> centre + x / 5 (the Brenier map between two squares)."""
-    g = torch.Generator().manual_seed(3)
-    k = 64
-    c = ((torch.arange(k, dtype=F64) + 0.5) / k) * 2 - 1
-    X = torch.stack(torch.meshgrid(c, c, indexing="xy"), -1).reshape(-1, 2)
-    Y = torch.rand((k * k, 2), generator=g, dtype=F64) * 0.4 + torch.tensor((0.2, -0.5), dtype=F64)
-    T = sliced_transport(X, Y, 100, g)
-    assert float(T[:, 0].min()) > 0.18 and float(T[:, 0].max()) < 0.62
-    assert float(T[:, 1].min()) > -0.52 and float(T[:, 1].max()) < -0.08
-    affine = torch.tensor((0.4, -0.3), dtype=F64) + X / 5
-    assert float((T - affine).norm(dim=1).mean()) < 0.02
+def test_transport_map_between_two_squares_is_the_affine_brenier_map():
+    """The uniform beam over a 50 mm square onto a uniform 20 mm square centred at (5, -3) mm
+    of a 60 mm receiver: the optimal map is x -> (5, -3) + 0.4 x (closed form: the
+    Brenier map between two axis-aligned squares is their affine map). The entropic map
+    meets it within a cell of the receiver's grid everywhere (blur about a quarter cell,
+    edge cells pulled inwards by the blur) and to a fifth of a cell in the mean (the
+    staircase of 0.78 mm source cells onto 0.94 mm target cells)."""
+    n = 128
+    c = ((torch.arange(n, dtype=F64) + 0.5) / n - 0.5) * 60.0
+    Y, X = torch.meshgrid(-c, c, indexing="ij")
+    target = ((X - 5).abs() < 10) & ((Y + 3).abs() < 10)
+    x, tx, ty = transport_map(target.to(F64), 50.0, 60.0, resolution=64)
+    assert x.shape == (64,) and float(x[0]) == pytest.approx(-25 + 25 / 64)
+    ex = 5 + 0.4 * x.view(1, -1)
+    ey = -3 + 0.4 * x.view(-1, 1)
+    pixel = 60.0 / 64
+    assert float((tx - ex).abs().max()) < pixel and float((ty - ey).abs().max()) < pixel
+    assert float((tx - ex).abs().mean()) < 0.2 * pixel and float((ty - ey).abs().mean()) < 0.2 * pixel
 
 
 @pytest.fixture(scope="module")

@@ -7,6 +7,7 @@ import sys
 from collections import Counter
 
 import numpy as np
+import pytest
 import torch
 from PIL import Image
 
@@ -26,20 +27,30 @@ def test_caustic_command_writes_a_design_that_the_general_tracer_reproduces(tmp_
     out = tmp_path / "design"
     done = cli("caustic", "square", "--out", str(out), "--size", "32", "--steps", "6", "--rays", "20000", "--grid", "16")
     assert done.returncode == 0, done.stderr[-3000:]
-    assert sorted(os.listdir(out)) == sorted(["heights.npy", "lens.obj", "caustic.png", "target.png", "caustic.toml",
-                                              "summary.json"])
+    assert sorted(os.listdir(out)) == sorted(["heights.npy", "lens.obj", "caustic.png", "target.png", "convergence.png",
+                                              "caustic.toml", "scene.blend", "summary.json"])
     summary = json.loads((out / "summary.json").read_text())
     for key in ("ssim", "psnr_db", "steps", "seconds", "rays_per_step", "thickness_mm", "steepest_slope_deg"):
         assert key in summary
     assert summary["steps"] == 6 and summary["rays_per_step"] == 20000 and summary["thickness_mm"]["min"] == 5.0
+    assert summary["check"]["rays"] == 80000 and summary["check"]["fresnel"] is True
+    assert len(summary["ssim_per_step"]) == 6 and summary["ssim_start"] is not None
+    with Image.open(out / "convergence.png") as plot:
+        assert plot.format == "PNG" and plot.size[0] > 300
     # The scene file alone, traced by the general tracer with 4x the rays on a fresh grid:
     scene = load_scene(out / "caustic.toml")
+    assert scene.fresnel  # the full physics
     lens = scene.elements[0].surface
     np.testing.assert_array_equal(lens.heights.detach().numpy(), np.load(out / "heights.npy"))
     for source in scene.sources:
         source.set_count(80_000)
     result = trace(scene, dtype=torch.float64)
     assert result.stats["power_balance_error"] < 1e-12
+    # The summary's figures are those of this re-trace (the caustic normalised to the target's power):
+    from skimage.metrics import structural_similarity
+    target = np.asarray(Image.open(out / "target.png"), dtype=np.float64) / 255.0
+    a = result.image.numpy() * target.sum() / result.image.numpy().sum()
+    assert structural_similarity(a, target, data_range=1.0) == pytest.approx(summary["ssim"], abs=0.02)
     image = result.image.numpy()
     designed = np.asarray(Image.open(out / "caustic.png"), dtype=np.float64)
     assert np.corrcoef(image.ravel(), designed.ravel())[0, 1] > 0.99
