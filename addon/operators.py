@@ -479,7 +479,6 @@ class ODAK_OT_check_torch(bpy.types.Operator):
 
 # ------------------------------------------------------------------ caustic design
 
-LR_PER_SIZE = 2e-3 / 50.0  # Adam's step per unit of the lens's side: the core's 2e-3 (mm) for its 50 mm lens
 CAUSTIC_FIELDS = tuple(CAUSTIC_DEFAULTS)
 POLL_SECONDS = 0.2  # how often the modal operator looks at the running design
 _active = []  # the CausticRun the modal operator is driving (at most one)
@@ -769,7 +768,7 @@ def start_caustic(context, settings, on_step=None):
 
     def make_designer():
         return caustic.Designer(target, size=size, distance=distance, grid=grid, glass=material, thickness=thickness,
-                                rays=rays, lr=LR_PER_SIZE * size, seed=0)
+                                rays=rays, seed=0, steps=int(settings.steps))  # Adam's step: the core's, scale-free
 
     job = CausticJob(make_designer, int(settings.steps), final_rays=rays, on_step=on_step)
     return CausticRun(plane, frame, size, settings, target, what, material, stack, job)

@@ -57,6 +57,7 @@ from .scene import Scene, trace
 from .surfaces.heightfield import Heightfield, extend
 
 D_LINE = 587.5618  # nm, the helium d line: the design wavelength
+MAX_DEFAULT_GRID = 256  # the default grid's largest (one control height per target pixel up to this)
 LR_PIXELS = 0.1  # Adam's step, in pixels of light moved on the receiver (the default lr)
 AVERAGE = 0.9  # the weight of the running average of the heights (about 10 steps)
 TRANSPORT_RESOLUTION = 128  # the transport map's finest grid (m x m source cells and target cells)
@@ -272,18 +273,23 @@ class Designer:
     """A caustic design that runs one Adam step at a time (`design` runs it to the end; the
     add-on steps it from a modal operator so Blender stays responsive). Arguments as `design`.
 
+    `steps`: the planned number of steps (for the step's cosine decay; None: no decay).
     After construction the transport start is done (`initial_heights`). `step()` runs one
     Adam step and returns its loss; `image` is that step's simulated image (power, detached)
-    and `losses` every step's loss. `finish(final_rays)` traces the current heights once more
-    with fresh rays and returns the `Design`.
+    and `losses` every step's loss; `averaged` the running average of the heights.
+    `finish(final_rays)` traces the averaged heights once more with fresh rays and returns
+    the `Design`.
     """
 
-    def __init__(self, target, size=50.0, distance=300.0, grid=64, glass="N-BK7", thickness=5.0, rays=200_000,
+    def __init__(self, target, size=50.0, distance=300.0, grid=None, glass="N-BK7", thickness=5.0, rays=400_000,
                  lr=None, smoothness=1e-4, seed=0, init="transport", dtype=torch.float64, receiver=None,
-                 blur=BLUR_SIGMA, wavelength=D_LINE, device="cpu", initial_rays=None, steps=None, average=AVERAGE):
+                 blur=BLUR_SIGMA, wavelength=D_LINE, device="cpu", initial_rays=None, steps=None, average=AVERAGE,
+                 step_pixels=LR_PIXELS):
         self.clock = time.perf_counter()
         if init not in ("transport", "flat"):
             raise ValueError(f"init: expected 'transport' or 'flat', got {init!r}")
+        if grid is None:
+            grid = default_grid(np.shape(target))
         if isinstance(grid, bool) or not isinstance(grid, int) or grid < 4:
             raise ValueError(f"grid: expected an integer >= 4, got {grid!r}")
         for name, value in (("size", size), ("distance", distance), ("thickness", thickness)):
@@ -314,8 +320,10 @@ class Designer:
         self.initial_image = None
         if init == "transport":
             self.initial_image = self.trace(self.initial_heights, initial_rays or rays).image
-        if lr is None:  # a step of the heights that moves light by LR_PIXELS of a pixel on the receiver
-            lr = LR_PIXELS * (self.receiver / max(H, W)) * spacing / (self.distance * (self.index - 1.0))
+        # the height step that moves light by one pixel on the receiver (small angles)
+        self.pixel_lr = (self.receiver / max(H, W)) * spacing / (self.distance * (self.index - 1.0))
+        if lr is None:  # a step of the heights that moves light by `step_pixels` pixels on the receiver
+            lr = step_pixels * self.pixel_lr
         self.lr, self.steps, self.average = float(lr), steps, average
         self.optimizer = torch.optim.Adam([self.heights], lr=self.lr)
         self.averaged = self.heights.detach().clone()
@@ -370,18 +378,28 @@ class Designer:
                       time.perf_counter() - self.clock, result.stats, self.wavelength)
 
 
-def design(target, size=50.0, distance=300.0, grid=64, glass="N-BK7", thickness=5.0, rays=200_000, steps=200,
+def default_grid(shape):
+    """Control heights per side for a target of `shape` `[H, W]`: one per pixel of the longer
+    side, at least 8 and at most MAX_DEFAULT_GRID (the surface can draw what the target shows)."""
+    return int(min(max(max(shape), 8), MAX_DEFAULT_GRID))
+
+
+def design(target, size=50.0, distance=300.0, grid=None, glass="N-BK7", thickness=5.0, rays=400_000, steps=150,
            lr=None, smoothness=1e-4, seed=0, init="transport", progress=None, dtype=torch.float64, receiver=None,
            blur=BLUR_SIGMA, wavelength=D_LINE, final_rays=None, device="cpu"):
     """Design a caustic slab whose exit face draws `target` (module notes for geometry and method).
 
     target: `[H, W]` luminance >= 0 (tensor or array; row 0 the +y edge), normalised to the
     beam's unit power. size: the lens's (and beam's) square side, mm. distance: exit face
-    to receiver, mm. grid: control heights per side. glass: a glass name (core.materials)
+    to receiver, mm. grid: control heights per side (default `default_grid`: one per target
+    pixel, at most 256). glass: a glass name (core.materials)
     or a material. thickness: the slab's thinnest, mm (the entry face lies
     `thickness` below the lowest control height, which is kept at z = 0). rays: rays per
     step (stratified, jittered, fresh each step). steps: Adam steps (0: stage 1 only).
-    lr: Adam's step (mm). smoothness: weight of the curvature term. seed: the random seed.
+    lr: Adam's step (mm; default: the step that moves light by `step_pixels` = 0.1 of a
+    receiver pixel, in the small-angle approximation), decayed by a cosine to a tenth over
+    the `steps`; the design is the running average of the iterates (weight `average` = 0.9
+    on the past). smoothness: weight of the curvature term. seed: the random seed.
     init: "transport" (stage 1) or "flat". progress(step, steps, loss): called after each
     step. dtype: the trace's dtype. receiver: the receiver's side (default `size`). blur:
     the loss's Gaussian sigma in pixels. wavelength: the design wavelength, nm.

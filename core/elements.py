@@ -459,7 +459,7 @@ class Lens(Element):
             its vertex: the new direction's columns and the reflected mask."""
             n = surface.normal_columns(xs, ys, zs)
             out, tir, cos_i, cos_t = kernels.snell_columns((L, M, Nz), n, n1, n2)
-            reflected = fresnel_choice(tracer, tir, cos_i, cos_t, n1, n2)
+            reflected = fresnel_choice(tracer, tir, cos_i, cos_t, n1, n2, rows)
             if reflected is not tir and bool((reflected & ~tir).any()):
                 # Fresnel's reflections (total internal ones are mirrored already).
                 two = 2.0 * torch.addcmul(torch.addcmul(L * n[0], M, n[1]), Nz, n[2])

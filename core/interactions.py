@@ -19,22 +19,33 @@ def refract_rows(bounce, rows, normal, n_from, n_to):
     reflected with probability R, so the expected power splits as R and T = 1 - R."""
     d = bounce.direction.index_select(0, rows)
     out, tir, cos_i, cos_t = kernels.refract_unit(d, normal, n_from, n_to)
-    reflected = fresnel_choice(bounce.tracer, tir, cos_i, cos_t, n_from, n_to)
+    reflected = fresnel_choice(bounce.tracer, tir, cos_i, cos_t, n_from, n_to, rows)
     if reflected is tir:
         return out, tir
     mirror = kernels.reflect_direction(d, normal)
     return torch.where((reflected & ~tir).unsqueeze(-1), mirror, out), reflected
 
 
-def fresnel_choice(tracer, tir, cos_i, cos_t, n1, n2):
+def fresnel_choice(tracer, tir, cos_i, cos_t, n1, n2, rows=None):
     """Which rays reflect at a refracting surface: those under total internal reflection
     and, when the scene asks for Fresnel, each other one with probability R (unpolarized)
     by the trace's seeded roulette. Counts both in the tracer; returns `tir` itself when
-    Fresnel is off."""
+    Fresnel is off. With the scene's `fresnel_mode = "weight"` no ray is chosen: each
+    transmitted ray of `rows` (the tracer's rows of these rays) keeps the fraction T = 1 - R
+    of its power, and the reflected R goes to the `reflected` account, not followed (the
+    expected transmitted power, without the roulette's noise; ghost light is left out)."""
     tracer.counts["tir"] += tir.sum()
     if not tracer.fresnel:
         return tir
     R, _, _, _ = kernels.fresnel(cos_i, cos_t, torch.as_tensor(n1), torch.as_tensor(n2))
+    if tracer.fresnel_mode == "weight":
+        if rows is None:
+            raise ValueError("rows: fresnel_mode 'weight' needs the rows whose power it weighs")
+        power = tracer.power.index_select(0, rows)
+        kept = torch.where(tir, power, power * (1.0 - R))
+        tracer.totals["reflected"] = tracer.totals["reflected"] + (power - kept).sum()
+        tracer.power = tracer.power.index_put((rows,), kept)
+        return tir
     reflected = tir | (tracer.uniform(tir.numel(), R) < R.detach())
     tracer.counts["fresnel_reflected"] += (reflected & ~tir).sum()
     return reflected

@@ -28,7 +28,8 @@ class Light:
 @dataclass
 class Scene:
     """Sources, elements, an optional detector and camera. `fresnel`: Fresnel reflection at
-    refracting surfaces (Russian roulette, `seed`); `absorption`: internal transmittance of
+    refracting surfaces (Russian roulette, `seed`; `fresnel_mode = "weight"`: transmitted
+    rays keep T = 1 - R of their power instead, the reflected light not followed); `absorption`: internal transmittance of
     the glasses (scene lengths in `unit`, 'mm' by default)."""
 
     sources: list
@@ -44,6 +45,7 @@ class Scene:
     absorption: bool = False
     seed: int = 0
     unit: str = "mm"
+    fresnel_mode: str = "roulette"
 
     @property
     def dispersive(self):

@@ -667,7 +667,9 @@ def _source(reader):
                             reader.get("half_angle", "number", default=10.0, low=0.0, low_open=True, high=180.0), **common)
     else:
         source = CollimatedSource(reader.get("center", "vector", required=True), _direction(reader),
-                                  reader.get("size", "vector", default=[1.0, 1.0], size=2, low=0.0), up=reader.get("up", "vector"), **common)
+                                  reader.get("size", "vector", default=[1.0, 1.0], size=2, low=0.0), up=reader.get("up", "vector"),
+                                  jitter=reader.get("jitter", "boolean", default=False),
+                                  seed=reader.get("seed", "integer", default=0, low=0, high=2 ** 31 - 1), **common)
     reader.done()
     return source
 
@@ -707,6 +709,7 @@ def parse_scene(data, filename=None, text=None):
     max_bounces = head.get("max_bounces", "integer", default=16, low=1, high=10_000)
     ambient = head.get("ambient_index", "number", default=1.0, low=0.0, low_open=True)
     fresnel = head.get("fresnel", "boolean", default=False)
+    fresnel_mode = head.get("fresnel_mode", "choice", default="roulette", choices=("roulette", "weight"))
     absorption = head.get("absorption", "boolean", default=False)
     seed = head.get("seed", "integer", default=0, low=0)
     unit = head.get("unit", "choice", default="mm", choices=("mm", "um", "cm", "m", "in"))
@@ -753,7 +756,8 @@ def parse_scene(data, filename=None, text=None):
         if not any(render["world_up"]):
             r.fail("world_up", "a non-zero vector", list(render["world_up"]))
         r.done()
-    return Scene(sources, elements, detector, camera, lights, ambient, max_bounces, name, render, fresnel, absorption, seed, unit)
+    return Scene(sources, elements, detector, camera, lights, ambient, max_bounces, name, render, fresnel, absorption, seed, unit,
+                 fresnel_mode)
 
 
 def load_scene(filename):

@@ -205,16 +205,39 @@ class ConeSource(_Source):
         return self._rays(self.position.to(dtype=dtype, device=device), direction, track_wavelength)
 
 
-class CollimatedSource(_Source):
-    """Parallel rays along `direction` from a grid over a `size = (width, height)` rectangle at `center`."""
+def uniform_hash(index, seed, stream=0):
+    """Uniform numbers in [0, 1) `[n]` (float64), one per integer of `index` `[n]`, the same for
+    the same (index, seed, stream) on any device and in any chunking: a 32-bit integer hash
+    (multiply, xor-shift rounds) of the index, the seed and the stream, so that a source
+    streamed in chunks draws the very numbers of one batch."""
+    mask = 0xFFFFFFFF
+    x = (index.to(torch.int64) * 2 + int(stream)) & mask
+    x = (x * 0x9E3779B1 + (int(seed) * 0x85EBCA6B & mask)) & mask
+    for _ in range(3):
+        x = x ^ (x >> 16)
+        x = (x * 0x045D9F3B) & mask
+    x = x ^ (x >> 16)
+    return x.to(torch.float64) / 4294967296.0
 
-    def __init__(self, center, direction, size=(1.0, 1.0), rays=1000, wavelength=550.0, power=1.0, up=None):
+
+class CollimatedSource(_Source):
+    """Parallel rays along `direction` from a grid over a `size = (width, height)` rectangle at
+    `center`; `jitter`: each ray at a random point of its grid cell (stratified sampling, the
+    points drawn by `uniform_hash` from `seed`) instead of the cell's centre."""
+
+    def __init__(self, center, direction, size=(1.0, 1.0), rays=1000, wavelength=550.0, power=1.0, up=None,
+                 jitter=False, seed=0):
         self.center = _checks.points(_checks.geometry(center, "center"), "center")[0]
         self.direction = kernels.normalize(_checks.points(direction, "direction", like=self.center)[0])
         self.size = _checks.as_tensor(size, "size", like=self.center).reshape(-1)
         if self.size.shape[0] != 2 or not torch.all(self.size >= 0):
             raise ValueError(f"size: expected two non-negative numbers (width, height), got {self.size.tolist()}")
         self.up = up
+        if not isinstance(jitter, bool):
+            raise ValueError(f"jitter: expected true or false, got {jitter!r}")
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ValueError(f"seed: expected an integer >= 0, got {seed!r}")
+        self.jitter, self.seed = jitter, seed
         self._common(rays, wavelength, power)
 
     def grid(self):
@@ -261,8 +284,12 @@ class CollimatedSource(_Source):
         right, up, n = self.frame(dtype, device)
         # Ray k of the grid is column k % nx, row k // nx (rows of constant v, u fastest).
         k = torch.arange(start, stop, device=device)
-        U = (((k % nx).to(dtype) + 0.5) / nx - 0.5) * self.size[0].to(dtype)
-        V = (((k // nx).to(dtype) + 0.5) / ny - 0.5) * self.size[1].to(dtype)
+        du = dv = 0.5
+        if self.jitter:
+            du = uniform_hash(k, self.seed, 0).to(dtype)
+            dv = uniform_hash(k, self.seed, 1).to(dtype)
+        U = (((k % nx).to(dtype) + du) / nx - 0.5) * self.size[0].to(dtype)
+        V = (((k // nx).to(dtype) + dv) / ny - 0.5) * self.size[1].to(dtype)
         origin = center + U.reshape(-1, 1) * right + V.reshape(-1, 1) * up
         direction = n.expand(origin.shape[0], 3)
         return self._rays(origin, direction, track_wavelength)

@@ -13,7 +13,7 @@ import torch
 from . import kernels, materials
 from .ray import Rays
 
-ACCOUNTS = ("detected", "absorbed", "escaped", "lost")
+ACCOUNTS = ("detected", "absorbed", "escaped", "lost", "reflected")  # reflected: Fresnel's R under fresnel_mode "weight"
 SPECTRAL_MAX = 64  # up to this many distinct wavelengths get a detector image each
 # Rays traced together: big enough that Python's per-operation cost is small beside the
 # arithmetic, small enough that a chunk's columns stay in the cores' L2 caches. Measured
@@ -137,6 +137,9 @@ class Tracer:
             element.register(self.media)
         self.dtype, self.device = dtype, device
         self.fresnel, self.absorption = scene.fresnel, scene.absorption
+        self.fresnel_mode = getattr(scene, "fresnel_mode", "roulette")
+        if self.fresnel_mode not in ("roulette", "weight"):
+            raise ValueError(f"fresnel_mode: expected 'roulette' or 'weight', got {self.fresnel_mode!r}")
         self.generator = torch.Generator(device=device).manual_seed(int(scene.seed)) if scene.fresnel else None
         if self.media.dispersive and wavelengths is None:
             names = [m.name for m in self.media.items if m.dispersive]

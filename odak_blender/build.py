@@ -59,10 +59,31 @@ def build_scene(scene, result=None, resolution=None, ray_radius=None, detail=Non
         if resolution is not None:
             camera = type(camera)(resolution=tuple(resolution), fov=camera.fov, fov_axis=camera.fov_axis,
                                   camera_to_world=camera.camera_to_world)
-        blender.add_camera(camera, name="camera")
+        blender.add_camera(camera, name="camera", clip=(0.01, _far_clip(scene, camera)))
         counts["camera"] = 1
         _last["size"] = (camera.width, camera.height)
     return counts
+
+
+def _far_clip(scene, camera, least=1000.0):
+    """The camera's far clipping distance: 1.5 times the farthest corner of the elements' and
+    the detector's boxes (infinite ones left out), and at least `least`."""
+    import torch
+
+    eye = torch.as_tensor(camera.camera_to_world, dtype=torch.float64)[:3, 3]
+    corners = []
+    for element in scene.elements:
+        try:
+            lo, hi = (torch.as_tensor(b, dtype=torch.float64).detach().cpu() for b in element.bounds())
+        except (AttributeError, NotImplementedError):
+            continue
+        if bool(torch.isfinite(lo).all() and torch.isfinite(hi).all()):
+            corners += [torch.stack([hi[i] if k >> i & 1 else lo[i] for i in range(3)]) for k in range(8)]
+    if scene.detector is not None:
+        corners += list(torch.as_tensor(scene.detector.corners(), dtype=torch.float64).detach().cpu().reshape(-1, 3))
+    if not corners:
+        return least
+    return max(least, 1.5 * float((torch.stack(corners) - eye.cpu()).norm(dim=1).max()))
 
 
 def drawn_figures(objects):

@@ -71,7 +71,8 @@ def scene_text(size, distance, thickness, glass, receiver, resolution, rays, wav
 #   python -m odak_blender render caustic.toml
 [scene]
 name = "caustic"
-fresnel = true  # Fresnel reflection at both faces: the full physics (the design itself leaves it out)
+fresnel = true  # Fresnel reflection at both faces (the design itself leaves it out)
+fresnel_mode = "weight"  # each ray keeps T = 1 - R of its power ("roulette": reflect a ray with probability R)
 
 [[source]]
 type = "collimated"
@@ -81,6 +82,8 @@ up = [0.0, 1.0, 0.0]
 size = [{size:.9g}, {size:.9g}]
 rays = {rays}
 wavelength = {wavelength:.9g}
+jitter = true  # one ray at a random point of each grid cell (the design's rays were random too)
+seed = 0
 
 [[element]]
 name = "caustic lens"
@@ -125,6 +128,7 @@ power = 2.5
 
 [render]
 samples = 32
+detector_image = "intensity"  # the caustic in grey, as the target is
 draw_rays = 24
 ray_radius = {0.002 * side:.9g}
 world_up = [0.0, 1.0, 0.0]
@@ -145,17 +149,21 @@ def figures(image, target):
             "psnr_db": float(peak_signal_noise_ratio(target, a, data_range=1.0))}
 
 
-def retrace(toml, rays, seed=1):
+def retrace(toml, rays, seed=1, fresnel_mode=None):
     """The bar's independent check: `toml` (the written caustic.toml) loaded and traced by the
-    general tracer with `rays` rays on the source's own grid (positions the design never
-    used), Fresnel reflection at both faces on; returns the `Result`."""
+    general tracer with `rays` rays, one at a random point of each cell of the source's grid
+    (drawn from `seed`: positions the design never used), Fresnel reflection at both faces
+    on (as the file says: transmission weights; or `fresnel_mode`); returns the `Result`."""
     from core.scene import trace
     from core.scene_file import load_scene
 
-    scene = load_scene(toml)  # fresnel = true in the file
+    scene = load_scene(toml)  # fresnel = true and jitter = true in the file
     scene.seed = seed
+    if fresnel_mode is not None:
+        scene.fresnel_mode = fresnel_mode
     for source in scene.sources:
         source.set_count(rays)
+        source.seed = seed  # random positions of the check's own
     return trace(scene, dtype=torch.float64)
 
 
@@ -194,12 +202,14 @@ def convergence_png(path, losses, ssims, checked=None, start=None):
     write_atomic(path, data.getvalue())
 
 
-def run(target, out="caustic", size=256, steps=200, rays=200_000, grid=64, lens_size=50.0, distance=300.0,
-        glass="N-BK7", thickness=5.0, seed=0, init="transport", quiet=False, exit_on_interrupt=False, blend=True):
+def run(target, out="caustic", size=256, steps=150, rays=400_000, grid=None, lens_size=50.0, distance=300.0,
+        glass="N-BK7", thickness=5.0, seed=0, init="transport", quiet=False, exit_on_interrupt=False, blend=True,
+        step_pixels=None):
     """Design, then write the outputs (module notes); returns the summary dict."""
     from core import caustic
 
     picture = load_target(target, size)  # a bad target fails here, before any output
+    grid = caustic.default_grid(picture.shape) if grid is None else grid
     names = OUTPUTS if blend else tuple(name for name in OUTPUTS if name != "scene.blend")
     outputs = OutputSet(out, names)
     try:
@@ -207,7 +217,8 @@ def run(target, out="caustic", size=256, steps=200, rays=200_000, grid=64, lens_
         with Interrupts(outputs, exit_now=exit_on_interrupt) as interrupts:
             clock = time.perf_counter()
             designer = caustic.Designer(picture, size=lens_size, distance=distance, grid=grid, glass=glass,
-                                        thickness=thickness, rays=rays, seed=seed, init=init)
+                                        thickness=thickness, rays=rays, seed=seed, init=init, steps=steps,
+                                        **({} if step_pixels is None else {"step_pixels": step_pixels}))
             ssims = []
             start = None if designer.initial_image is None else figures(designer.initial_image.cpu().numpy(),
                                                                         picture)["ssim"]
@@ -239,19 +250,26 @@ def run(target, out="caustic", size=256, steps=200, rays=200_000, grid=64, lens_
             save_image(outputs.path("caustic.png"),
                        torch.from_numpy(caustic_image / max(caustic_image.max(), 1e-300)), cmin=0.0, cmax=1.0)
             check = figures(caustic_image, picture)
+            roulette = retrace(outputs.path("caustic.toml"), 4 * rays, seed=seed + 1, fresnel_mode="roulette")
+            check_roulette = figures(roulette.image.detach().double().cpu().numpy(), picture)
             convergence_png(outputs.path("convergence.png"), result.losses, ssims, check["ssim"], start)
             if blend:
                 from .caustic_render import write_blend
                 write_blend(outputs.path("caustic.toml"), checked, outputs.path("scene.blend"))
             slope_x, slope_y = np.gradient(heights, lens_size / (grid - 1))
             summary = {"target": str(target), "size_px": size, "steps": steps, "rays_per_step": rays, "grid": grid,
-                       "init": init, "lens_size_mm": lens_size, "distance_mm": distance, "glass": glass,
+                       "init": init, "step_pixels": designer.lr / designer.pixel_lr,
+                       "lens_size_mm": lens_size, "distance_mm": distance, "glass": glass,
                        "seconds": time.perf_counter() - clock, "design_seconds": design_seconds,
                        **check,
-                       "check": {"what": "caustic.toml re-traced by the general tracer: 4x the rays, on the "
-                                         "source's grid (positions the design never used), Fresnel on",
-                                 "rays": 4 * rays, "fresnel": True, "seconds": check_seconds,
-                                 "detected_power": float(caustic_image.sum())},
+                       "check": {"what": "caustic.toml re-traced by the general tracer: 4x the rays at fresh random "
+                                         "positions (one in each cell of the source's grid), Fresnel on: each "
+                                         "ray keeps T = 1 - R of its power; 'roulette': the same with Fresnel "
+                                         "by Russian roulette (unbiased, noisier)",
+                                 "rays": 4 * rays, "fresnel": "weight", "seconds": check_seconds,
+                                 "detected_power": float(caustic_image.sum()),
+                                 "roulette": {**check_roulette, "fresnel": "roulette",
+                                              "detected_power": float(roulette.image.sum())}},
                        "design_trace": {**figures(image, picture), "rays": rays, "fresnel": False},
                        "thickness_mm": {"min": thickness, "max": thickness + float(heights.max() - heights.min())},
                        "steepest_slope_deg": math.degrees(math.atan(float(np.hypot(slope_x, slope_y).max()))),

@@ -42,9 +42,10 @@ The light: a sun of angle 0 gave the caustic closest to the core's (correlation 
 
 Limits of MNEE seen here (measured, not a bug of this module): each light sample finds at
 most one refracted path to the light (where several parts of the lens send light to one
-point, the others are missed), and Cycles clamps MNEE's geometry factor (the concentration
-of light) at 2: on the 128 px ring design the brightest pixel is 1.92 times the unlensed
-irradiance where the core's is 17.9 times, the ring is a broad band of clamped brightness,
+point, the others are missed), and the concentration of light it renders stays below about
+2 (as if its geometry factor were clamped there; we did not find it documented): on the
+128 px ring design the brightest pixel is 1.92 times the unlensed irradiance where the
+core's is 17.9 times, the ring is a broad band of clamped brightness,
 and the receiver gets 36 % of the beam's power. More samples do not help (SSIM against the
 core 0.721 at 16 samples, 0.722 at 256): the difference is bias, not noise.
 """

@@ -114,10 +114,10 @@ def test_design_caustic_makes_the_lens_and_receiver_in_the_planes_frame(addon, s
     assert bpy.ops.odak.design_caustic(target="FILE", filepath=str(path), distance=distance, thickness=thickness,
                                        glass="N-BK7", **TINY) == {"FINISHED"}
     seconds = time.perf_counter() - clock
-    # The core's design, run here with the same inputs (Adam's step scaled with the lens: 2e-3 per 50).
+    # The core's design, run here with the same inputs (its default, scale-free Adam step).
     expected_target = load_target(str(path), 16)
     designer = Designer(expected_target, size=size, distance=distance, grid=8, glass="N-BK7", thickness=thickness,
-                        rays=4096, lr=2e-3 * size / 50, seed=0)
+                        rays=4096, seed=0, steps=2)
     designer.step()
     designer.step()
     design = designer.finish(4096)

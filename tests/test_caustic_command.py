@@ -33,13 +33,14 @@ def test_caustic_command_writes_a_design_that_the_general_tracer_reproduces(tmp_
     for key in ("ssim", "psnr_db", "steps", "seconds", "rays_per_step", "thickness_mm", "steepest_slope_deg"):
         assert key in summary
     assert summary["steps"] == 6 and summary["rays_per_step"] == 20000 and summary["thickness_mm"]["min"] == 5.0
-    assert summary["check"]["rays"] == 80000 and summary["check"]["fresnel"] is True
+    assert summary["check"]["rays"] == 80000 and summary["check"]["fresnel"] == "weight"
+    assert 0 < summary["check"]["roulette"]["ssim"] <= 1
     assert len(summary["ssim_per_step"]) == 6 and summary["ssim_start"] is not None
     with Image.open(out / "convergence.png") as plot:
         assert plot.format == "PNG" and plot.size[0] > 300
     # The scene file alone, traced by the general tracer with 4x the rays on a fresh grid:
     scene = load_scene(out / "caustic.toml")
-    assert scene.fresnel  # the full physics
+    assert scene.fresnel and scene.fresnel_mode == "weight" and scene.sources[0].jitter  # Fresnel on, random positions
     lens = scene.elements[0].surface
     np.testing.assert_array_equal(lens.heights.detach().numpy(), np.load(out / "heights.npy"))
     for source in scene.sources:

@@ -191,3 +191,18 @@ def test_cycles_caustic_lights_the_receiver_where_the_core_does(tmp_path):
     assert same > 0.5
     assert same > np.corrcoef(a[:, ::-1].ravel(), b.ravel())[0, 1] + 0.2
     assert same > np.corrcoef(a[::-1].ravel(), b.ravel())[0, 1] + 0.2
+
+
+def test_the_camera_clips_beyond_a_far_receiver(tmp_path):
+    """A receiver 2 m away: the camera's far clip reaches past every corner of the slab and the
+    receiver (measured from the camera in Blender), where Blender's 1000-unit default would
+    have cut the slab off."""
+    np.save(tmp_path / "heights.npy", ramp())
+    toml = tmp_path / "caustic.toml"
+    toml.write_text(scene_text(SIZE, 2000.0, THICKNESS, "N-BK7", SIZE, (16, 16), 4096, 587.5618))
+    caustic_render.write_blend(toml, trace(load_scene(toml), dtype=torch.float64), tmp_path / "scene.blend")
+    camera = bpy.data.objects["camera"]
+    eye = np.array(camera.matrix_world.translation)
+    farthest = max(np.linalg.norm(world_vertices(bpy.data.objects[name]) - eye, axis=1).max()
+                   for name in ("caustic lens", "detector"))
+    assert farthest > 1000.0 and camera.data.clip_end > farthest

@@ -207,3 +207,42 @@ def test_fresnel_in_the_achromat_closes_the_power_balance():
     R = ((1 - n_baf) / (1 + n_baf)) ** 2
     sigma = math.sqrt(R * (1 - R) / m)
     assert abs(first_reflected / m - R) <= 4 * sigma
+
+
+def test_fresnel_weight_mode_transmits_the_expected_power_without_noise():
+    """`fresnel_mode = "weight"`: through the achromat on axis (normal incidence at all three
+    surfaces) every ray keeps the product of T = 1 - ((n1 - n2) / (n1 + n2))^2 over the three
+    surfaces, exactly (rounding), none is reflected by the roulette, the reflected power is
+    the rest (`reflected_power`) and the power balance closes; the same through one plane
+    (the general refracting path); a mode that does not exist is refused."""
+    m = 4000
+    n_baf = float(ref.sellmeier_index("N-BAF10", ref.D_LINE))
+    n_sf6 = float(ref.sellmeier_index("N-SF6HT", ref.D_LINE))
+    lens = Lens("ach", [{"radius": 33.3}, {"radius": -22.28}, {"radius": -291.07}], [9.0, 2.5], ["N-BAF10", "N-SF6HT"], 25.4)
+
+    def axial(count):
+        o = torch.zeros(count, 3, dtype=F64)
+        o[:, 2] = -10.0
+        d = torch.zeros(count, 3, dtype=F64)
+        d[:, 2] = 1.0
+        return Rays(o, d, wavelength=torch.full((count,), ref.D_LINE, dtype=F64),
+                    power=torch.full((count,), 1.0 / count, dtype=F64))
+
+    T = 1.0
+    for a, b in ((1.0, n_baf), (n_baf, n_sf6), (n_sf6, 1.0)):
+        T *= 1.0 - ((a - b) / (a + b)) ** 2
+    weighed = trace(Scene([], [lens], fresnel=True, fresnel_mode="weight"), rays=axial(m), dtype=F64).stats
+    assert weighed["fresnel_reflected_rays"] == 0 and weighed["escaped_rays"] == m
+    assert weighed["escaped_power"] == pytest.approx(T, rel=1e-13)
+    assert weighed["reflected_power"] == pytest.approx(1.0 - T, rel=1e-12)
+    assert weighed["power_balance_error"] < 1e-12
+    # The plain refracting path (a plane into n = 1.5): the roulette reflects R of the rays
+    # (test above); the weights give T = 0.96 exactly to every ray, all of them forward.
+    plate = plate_scene(True)
+    plate.fresnel_mode = "weight"
+    result = trace(plate, rays=normal_beam(1000), dtype=F64, keep_paths=1000)
+    assert result.stats["escaped_power"] == pytest.approx(0.96, rel=1e-14)
+    assert result.stats["reflected_power"] == pytest.approx(0.04, rel=1e-12)
+    assert np.all(to64(result.paths.end)[:, 2] > -1e-12)  # nothing goes back
+    with pytest.raises(ValueError, match="fresnel_mode: expected 'roulette' or 'weight'"):
+        trace(Scene([], [lens], fresnel=True, fresnel_mode="split"), rays=axial(4), dtype=F64)

@@ -209,3 +209,29 @@ def test_the_command_line_traces_in_chunks_of_its_memory_budget(tmp_path):
     stats = json.loads((out / "summary.json").read_text())["stats"]
     assert stats["chunk"] == int(20e6 // BYTES_PER_RAY[4]) and stats["threads"] == 1
     assert stats["rays"] > 2 * stats["chunk"] and stats["power_balance_error"] < 1e-6
+
+
+def test_a_jittered_beam_streams_the_same_rays_and_keeps_one_in_each_cell():
+    """`jitter = true`: one ray at a random point of each grid cell. Streamed in uneven chunks
+    the rays are those of one batch, bit for bit; every ray lies inside its own cell (so the
+    beam stays stratified); the offsets in the cell are spread as uniform numbers are (mean
+    1/2 and variance 1/12 within 4 standard errors); another seed moves them."""
+    beam = CollimatedSource([0.0, 0.0, -1.0], [0.0, 0.0, 1.0], size=(4.0, 2.0), rays=20000, jitter=True, seed=7)
+    nx, ny = beam.grid()
+    whole = beam.emit(torch.float64).origin
+    parts = torch.cat([beam.emit(torch.float64, start=a, stop=b).origin
+                       for a, b in ((0, 1), (1, 4999), (4999, 12345), (12345, beam.emitted()))])
+    assert torch.equal(whole, parts)
+    k = torch.arange(beam.emitted())
+    u = (whole[:, 0] / 4.0 + 0.5) * nx - (k % nx)  # the offset inside the cell, in cells
+    v = (whole[:, 1] / 2.0 + 0.5) * ny - (k // nx)
+    n = float(k.numel())
+    for w in (u, v):
+        assert float(w.min()) >= 0.0 and float(w.max()) < 1.0
+        assert abs(float(w.mean()) - 0.5) < 4 * (1 / 12) ** 0.5 / n ** 0.5
+        assert abs(float(w.var()) - 1 / 12) < 4 * (1 / 180) ** 0.5 / n ** 0.5
+    assert float(torch.corrcoef(torch.stack((u, v)))[0, 1]) ** 2 < 16 / n  # the two streams independent
+    other = CollimatedSource([0.0, 0.0, -1.0], [0.0, 0.0, 1.0], size=(4.0, 2.0), rays=20000, jitter=True, seed=8)
+    assert float((other.emit(torch.float64).origin - whole).abs().max()) > 0.5 * 4.0 / nx
+    with pytest.raises(ValueError, match="jitter: expected true or false"):
+        CollimatedSource([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], jitter=1)
