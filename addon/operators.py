@@ -804,12 +804,9 @@ class ODAK_OT_design_caustic(bpy.types.Operator):
                 setattr(self, name, getattr(settings, name))
         if context.window is None:  # no window to run in: to the end, here
             return self.execute(context)
-        if _active:
-            return _fail(self, "a caustic design is running: wait for it or press Esc to cancel it")
-        try:
-            run = start_caustic(context, self)
-        except (CausticError, deps.MissingTorch) as error:
-            return _fail(self, str(error))
+        run = self._prepare(context)
+        if isinstance(run, set):
+            return run
         run.job.start()
         _active.append(run)
         self._run = run
@@ -856,13 +853,19 @@ class ODAK_OT_design_caustic(bpy.types.Operator):
         self._run.job.cancel()
         self._stop(context)
 
-    def execute(self, context):
+    def _prepare(self, context):
+        """The CausticRun of these settings, or the operator's {'CANCELLED'} with the reason reported."""
         if _active:
             return _fail(self, "a caustic design is running: wait for it or press Esc to cancel it")
         try:
-            run = start_caustic(context, self)
+            return start_caustic(context, self)
         except (CausticError, deps.MissingTorch) as error:
             return _fail(self, str(error))
+
+    def execute(self, context):
+        run = self._prepare(context)
+        if isinstance(run, set):
+            return run
         run.job.run()
         status, level, message = run.conclude(context)
         self.report({level}, message)

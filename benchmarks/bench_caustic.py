@@ -8,8 +8,11 @@ same steps and rays (`--init flat`), in the same run.
 
     python benchmarks/bench_caustic.py [--targets ring,camera] [--flat ring,camera] [--out DIR]
                                        [--size 256] [--extra "--steps 200"]
+    python benchmarks/bench_caustic.py --report DIR     # the table of designs already made
 
-Prints a Markdown table; each design is left in DIR/NAME (and DIR/NAME-flat).
+Prints a Markdown table; each design is left in DIR/NAME (and DIR/NAME-flat). The time is
+the whole command's wall time (with --report: summary.json's `seconds`, the command's own
+clock from the target's loading to the last output).
 """
 import argparse
 import json
@@ -35,6 +38,18 @@ def run(name, out, size, extra):
         return json.load(stream), seconds
 
 
+HEADER = ("| target | start | SSIM | PSNR (dB) | SSIM, Fresnel by roulette | SSIM of the start | command (s) | "
+          "steepest slope (deg) | thickness (mm) |\n|---|---|---|---|---|---|---|---|---|")
+
+
+def row(name, init, summary, seconds):
+    roulette = summary["check"]["roulette"]["ssim"]
+    start = summary.get("ssim_start")
+    return (f"| {name} | {init} | {summary['ssim']:.3f} | {summary['psnr_db']:.1f} | {roulette:.3f} | "
+            f"{'-' if start is None else f'{start:.3f}'} | {seconds:.0f} | {summary['steepest_slope_deg']:.2f} | "
+            f"{summary['thickness_mm']['min']:.3g} to {summary['thickness_mm']['max']:.3g} |")
+
+
 def main():
     from odak_blender.caustic_targets import BUILTIN
 
@@ -44,21 +59,29 @@ def main():
     parser.add_argument("--size", type=int, default=256)
     parser.add_argument("--out", default=None, help="where the designs go (default: a temporary folder)")
     parser.add_argument("--extra", default="", help="more options for the command, e.g. \"--steps 100\"")
+    parser.add_argument("--report", default=None, help="only print the table of the designs already in this folder "
+                                                        "(the command's time: summary.json's seconds)")
     args = parser.parse_args()
+    if args.report:
+        print(HEADER)
+        for name in sorted(os.listdir(args.report)):
+            path = os.path.join(args.report, name, "summary.json")
+            if os.path.exists(path):
+                with open(path) as stream:
+                    summary = json.load(stream)
+                print(row(summary["target"], summary["init"], summary, summary["seconds"]))
+        return
     out = args.out or tempfile.mkdtemp(prefix="odak-caustic-bench-")
     extra = args.extra.split()
     flat = [t for t in args.flat.split(",") if t]
     print(f"designs in {out}; {os.cpu_count()} CPUs; options: --size {args.size} {args.extra}".rstrip())
     print()
-    print("| target | start | SSIM | PSNR (dB) | command (s) | design (s) | check rays | steps x rays |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(HEADER)
     for name in [t for t in args.targets.split(",") if t]:
         for init in ("transport", "flat") if name in flat else ("transport",):
             folder = os.path.join(out, name if init == "transport" else f"{name}-flat")
             summary, seconds = run(name, folder, args.size, extra + (["--init", "flat"] if init == "flat" else []))
-            print(f"| {name} | {init} | {summary['ssim']:.3f} | {summary['psnr_db']:.1f} | {seconds:.0f} | "
-                  f"{summary['design_seconds']:.0f} | {summary['check']['rays']:,} | "
-                  f"{summary['steps']} x {summary['rays_per_step']:,} |", flush=True)
+            print(row(name, init, summary, seconds), flush=True)
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ DESIGN is a folder written by `python -m odak_blender caustic` (caustic.toml, he
 target.png). Two pictures of the same receiver at the detector's resolution:
 
 - core: caustic.toml traced by the general tracer (`core.scene.trace`, float64) with
-  `--ray-factor` times the rays the file gives (Fresnel as the file says: off);
+  `--ray-factor` times the rays the file gives (Fresnel as the file says);
 - cycles: `odak_blender.caustic_render.cycles_caustic`, Cycles' manifold next-event
   estimation through the exit face with `--samples` samples per pixel, no denoiser
   (see that module for the scene and for MNEE's limits).

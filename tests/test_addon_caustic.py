@@ -354,7 +354,7 @@ def _operator(addon, **given):
 
     class Operator:
         invoke, modal, cancel, execute = op_class.invoke, op_class.modal, op_class.cancel, op_class.execute
-        _show, _stop = op_class._show, op_class._stop
+        _show, _stop, _prepare = op_class._show, op_class._stop, op_class._prepare
 
         def __init__(self):
             self.__dict__.update(addon.properties.CAUSTIC_DEFAULTS, **given)
