@@ -314,8 +314,8 @@ def test_python_callers_get_keyboard_interrupt_and_their_signal_setup_back(tmp_p
     try:
         timer = threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT))
         timer.start()
-        with pytest.raises(KeyboardInterrupt):
-            pipeline.run(out=str(out), render=False, rays=2_000_000, quiet=True)
+        with pytest.raises(KeyboardInterrupt):  # 20 M rays: seconds of work, far past the signal at 0.5 s
+            pipeline.run(out=str(out), render=False, rays=20_000_000, quiet=True)
         timer.join()
         assert signal.set_wakeup_fd(mine_w.fileno()) == mine_w.fileno()  # ours again
         mine_r.settimeout(2.0)
