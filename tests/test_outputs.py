@@ -305,6 +305,9 @@ def test_python_callers_get_keyboard_interrupt_and_their_signal_setup_back(tmp_p
     and the wakeup fd and the SIGINT handler are the caller's again."""
     from odak_blender import pipeline
 
+    # A caller with Python's own SIGINT handler (an earlier test or library in this process may have
+    # left another one; that case, where run() leaves SIGINT to the caller, has its own tests).
+    found = signal.signal(signal.SIGINT, signal.default_int_handler)
     out = tmp_path / "out"
     pipeline.run(out=str(out), render=False, rays=100, quiet=True)
     before = contents(out)
@@ -314,8 +317,8 @@ def test_python_callers_get_keyboard_interrupt_and_their_signal_setup_back(tmp_p
     try:
         timer = threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT))
         timer.start()
-        with pytest.raises(KeyboardInterrupt):  # 20 M rays: seconds of work, far past the signal at 0.5 s
-            pipeline.run(out=str(out), render=False, rays=20_000_000, quiet=True)
+        with pytest.raises(KeyboardInterrupt):  # 8 M rays: seconds of work, far past the signal at 0.5 s
+            pipeline.run(out=str(out), render=False, rays=8_000_000, quiet=True)
         timer.join()
         assert signal.set_wakeup_fd(mine_w.fileno()) == mine_w.fileno()  # ours again
         mine_r.settimeout(2.0)
@@ -324,6 +327,7 @@ def test_python_callers_get_keyboard_interrupt_and_their_signal_setup_back(tmp_p
         signal.set_wakeup_fd(previous)
         mine_r.close()
         mine_w.close()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        handler = signal.signal(signal.SIGINT, found)
+    assert handler is signal.default_int_handler
     assert [t for t in threading.enumerate() if t.name == "odak-blender interrupts"] == []
     assert contents(out) == before
