@@ -330,11 +330,13 @@ class Designer:
         self.losses = []
         self.image = self.initial_image
 
-    def trace(self, heights, rays):
-        """An independent trace (no gradients) of `heights` with `rays` fresh rays: the `Result`."""
+    def trace(self, heights, rays, scene=None):
+        """An independent trace (no gradients) of `heights` (or their `scene`, made by
+        `make_scene`) with `rays` fresh rays: the `Result`."""
         with torch.no_grad():
-            _, scene = make_scene(heights.detach(), self.size, self.distance, self.thickness, self.material,
-                                  self.resolution, self.receiver)
+            if scene is None:
+                _, scene = make_scene(heights.detach(), self.size, self.distance, self.thickness, self.material,
+                                      self.resolution, self.receiver)
             return trace(scene, rays=design_rays(rays, self.size, self.thickness, self.dtype, self.device,
                                                  self.generator, self.wavelength), dtype=self.dtype)
 
@@ -373,7 +375,7 @@ class Designer:
         final = (self.averaged if self.losses else self.heights).detach().clone()
         surface, scene = make_scene(final, self.size, self.distance, self.thickness, self.material, self.resolution,
                                     self.receiver)
-        result = self.trace(final, final_rays or self.rays)
+        result = self.trace(final, final_rays or self.rays, scene)
         return Design(final, surface, scene, list(self.losses), result.image, self.initial_image, self.target,
                       time.perf_counter() - self.clock, result.stats, self.wavelength)
 
