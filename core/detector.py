@@ -20,7 +20,9 @@ class Detector(Surface):
 
     kind = "detector"
 
-    def __init__(self, center, normal, size, resolution, up=None):
+    FIELDS = ("binning", "huygens")
+
+    def __init__(self, center, normal, size, resolution, up=None, field=None, huygens_distance=None):
         self.center = _checks.points(_checks.geometry(center, "center"), "center")[0]
         normal = _checks.points(normal, "normal", like=self.center)[0]
         up = None if up is None else _checks.points(up, "up", like=self.center)[0]
@@ -39,6 +41,13 @@ class Detector(Surface):
             raise ValueError(f"resolution: {width}x{height} is {width * height:,} pixels; the limit is {MAX_PIXELS:,} "
                              f"({MAX_SIDE}x{MAX_SIDE}, an image of {MAX_PIXELS * 8 / 2 ** 30:.1f} GiB in float64)")
         self.resolution = (width, height)
+        if field is not None and field not in self.FIELDS:
+            raise ValueError(f"field: expected one of {', '.join(map(repr, self.FIELDS))} or None (chosen by the scene), "
+                             f"got {field!r}")
+        if huygens_distance is not None and (isinstance(huygens_distance, bool) or not isinstance(huygens_distance, (int, float))
+                                             or not huygens_distance > 0):
+            raise ValueError(f"huygens_distance: expected a number > 0 (scene units), got {huygens_distance!r}")
+        self.field, self.huygens_distance = field, None if huygens_distance is None else float(huygens_distance)
 
     def corners(self):
         """The four corners `[4, 3]`: bottom-left, bottom-right, top-right, top-left."""

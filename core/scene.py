@@ -46,6 +46,7 @@ class Scene:
     seed: int = 0
     unit: str = "mm"
     fresnel_mode: str = "roulette"
+    coherent: bool = False
 
     @property
     def dispersive(self):

@@ -166,8 +166,11 @@ class _Source:
         """Emit `rays` rays from now on (checked as the constructor checks it)."""
         self.count = _ray_count(rays)
 
-    def _common(self, rays, wavelength, power):
+    def _common(self, rays, wavelength, power, phase=0.0):
         rays = _ray_count(rays)
+        if isinstance(phase, bool) or not isinstance(phase, (int, float)) or not math.isfinite(phase):
+            raise ValueError(f"phase: expected a finite number of radians, got {phase!r}")
+        self.phase = float(phase)
         if not (isinstance(wavelength, (int, float)) and 100.0 <= wavelength <= 20000.0):
             raise ValueError(f"wavelength: expected a number of nanometres in 100..20000, got {wavelength!r}")
         if not (isinstance(power, (int, float)) and power >= 0):
@@ -178,9 +181,9 @@ class _Source:
 class PointSource(_Source):
     """An isotropic point source: `rays` directions over the whole sphere."""
 
-    def __init__(self, position, rays=1000, wavelength=550.0, power=1.0):
+    def __init__(self, position, rays=1000, wavelength=550.0, power=1.0, phase=0.0):
         self.position = _checks.points(_checks.geometry(position, "position"), "position")[0]
-        self._common(rays, wavelength, power)
+        self._common(rays, wavelength, power, phase)
 
     def emit(self, dtype=torch.float32, device="cpu", track_wavelength=False, start=0, stop=None):
         start, stop = self._range(start, stop)
@@ -191,13 +194,13 @@ class PointSource(_Source):
 class ConeSource(_Source):
     """A point source whose rays fill a cone of `half_angle` degrees about `direction`."""
 
-    def __init__(self, position, direction, half_angle=10.0, rays=1000, wavelength=550.0, power=1.0):
+    def __init__(self, position, direction, half_angle=10.0, rays=1000, wavelength=550.0, power=1.0, phase=0.0):
         self.position = _checks.points(_checks.geometry(position, "position"), "position")[0]
         self.direction = kernels.normalize(_checks.points(direction, "direction", like=self.position)[0])
         if not (isinstance(half_angle, (int, float)) and 0 < half_angle <= 180):
             raise ValueError(f"half_angle: expected degrees in (0, 180], got {half_angle!r}")
         self.half_angle = float(half_angle)
-        self._common(rays, wavelength, power)
+        self._common(rays, wavelength, power, phase)
 
     def emit(self, dtype=torch.float32, device="cpu", track_wavelength=False, start=0, stop=None):
         start, stop = self._range(start, stop)
@@ -226,7 +229,7 @@ class CollimatedSource(_Source):
     points drawn by `uniform_hash` from `seed`) instead of the cell's centre."""
 
     def __init__(self, center, direction, size=(1.0, 1.0), rays=1000, wavelength=550.0, power=1.0, up=None,
-                 jitter=False, seed=0):
+                 jitter=False, seed=0, phase=0.0):
         self.center = _checks.points(_checks.geometry(center, "center"), "center")[0]
         self.direction = kernels.normalize(_checks.points(direction, "direction", like=self.center)[0])
         self.size = _checks.as_tensor(size, "size", like=self.center).reshape(-1)
@@ -238,7 +241,7 @@ class CollimatedSource(_Source):
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise ValueError(f"seed: expected an integer >= 0, got {seed!r}")
         self.jitter, self.seed = jitter, seed
-        self._common(rays, wavelength, power)
+        self._common(rays, wavelength, power, phase)
 
     def grid(self):
         """Columns x rows of the grid: as square as the aspect ratio allows, about `rays` points."""

@@ -110,6 +110,14 @@ class Bounce:
         self.tracer.totals[account] = self.tracer.totals[account] + self.tracer.power.index_select(0, rows).sum()
         self.tracer.counts[account] += rows.numel()
 
+    def add_path(self, rows, delta):
+        """Optical path `delta` `[k]` (scene units; a phase step times lambda / 2 pi) added to
+        the rays of `rows`, where the trace tracks optical paths (coherent scenes); a no-op
+        otherwise. What an ideal lens or a reflection's phase change uses."""
+        tracer = self.tracer
+        if tracer.opl is not None and rows.numel():
+            tracer.opl = tracer.opl.index_put((rows,), tracer.opl.index_select(0, rows) + delta.to(tracer.opl.dtype))
+
     def skip(self, rows):
         """The rays of `rows` are certified not to meet the current element on their next
         segment: the next bounce does not test them against it."""
