@@ -1,4 +1,6 @@
 """A differentiable detector: a rectangle that accumulates ray power into an image."""
+import math
+
 import torch
 
 from . import _checks, kernels
@@ -106,6 +108,49 @@ class Detector(Surface):
         for offset, weight in ((0, top * (1 - fc)), (right, top * fc), (down, bottom * (1 - fc)), (down + right, bottom * fc)):
             image = image.index_add(0, base + offset if offset else base, weight)
         return image.view(height, width) if group is None else image.view(groups, height, width)
+
+    def pixel_centers(self):
+        """The centres of the pixels `[H, W, 3]` (row 0 the `up` edge, columns along `right`)."""
+        width, height = self.resolution
+        like = dict(dtype=self.center.dtype, device=self.center.device)
+        x = ((torch.arange(width, **like) + 0.5) / width - 0.5) * self.size[0]
+        y = (0.5 - (torch.arange(height, **like) + 0.5) / height) * self.size[1]
+        return self.center + x.view(1, -1, 1) * self.right + y.view(-1, 1, 1) * self.up
+
+    def splat_field(self, points, direction, amplitude, opl, k, group=None, groups=1):
+        """Coherent binning: the complex amplitudes of rays landing at `points` `[m, 3]`, each
+        `amplitude * exp(i k (opl + d . (c - p)))` at the centre c of each of the four pixels
+        its bilinear weights reach (the ray as a local plane wave along its `direction` d:
+        the phase is the pixel centre's, not the landing point's). `amplitude`, `opl`, `k`
+        `[m]`. Returns the real and imaginary parts `[2, groups, H, W]` (sums of weights x
+        amplitudes; `Tracer.fields` scales them). k opl is reduced modulo 2 pi first, in the
+        trace's dtype. Differentiable as `splat`."""
+        width, height = self.resolution
+        local = (points - self.center) @ torch.stack((self.right, self.up), 1)
+        x, y = local[:, 0], local[:, 1]
+        column = ((x / self.size[0] + 0.5) * width - 0.5).clamp(0, width - 1)
+        row = ((0.5 - y / self.size[1]) * height - 0.5).clamp(0, height - 1)
+        c0 = column.detach().floor().clamp(max=max(width - 2, 0))
+        r0 = row.detach().floor().clamp(max=max(height - 2, 0))
+        fc, fr = column - c0, row - r0
+        along_x, along_y = direction @ self.right, direction @ self.up
+        base_phase = torch.remainder(k * opl, 2.0 * math.pi)
+        re = torch.zeros(groups * height * width, dtype=amplitude.dtype, device=amplitude.device)
+        im = torch.zeros_like(re)
+        base = r0.long() * width + c0.long()
+        if group is not None:
+            base = base + group * (height * width)
+        dc1, dr1 = (1 if width > 1 else 0), (1 if height > 1 else 0)
+        for dc, dr, weight in ((0, 0, (1 - fr) * (1 - fc)), (dc1, 0, (1 - fr) * fc), (0, dr1, fr * (1 - fc)),
+                               (dc1, dr1, fr * fc)):
+            xc = ((c0 + dc + 0.5) / width - 0.5) * self.size[0]
+            yc = (0.5 - (r0 + dr + 0.5) / height) * self.size[1]
+            phase = base_phase + k * ((xc - x) * along_x + (yc - y) * along_y)
+            a = weight * amplitude
+            index = base + (dc + dr * width)
+            re = re.index_add(0, index, a * torch.cos(phase))
+            im = im.index_add(0, index, a * torch.sin(phase))
+        return torch.stack((re, im)).view(2, groups, height, width)
 
     def residual(self, points, index=None):
         return ((points - self.center) @ self.normal).abs()

@@ -12,7 +12,8 @@ drawing) and `to(dtype, device)`.
   a singlet, a cemented doublet or triplet. Rays that enter through its first surface are
   traced through the rest in order (the element knows its surface order); the others,
   and rays that reflect inside, go surface by surface through the tracer.
-- `Stop`: a plane that absorbs everything outside its opening.
+- `Stop`: a plane that absorbs everything outside its opening (or openings).
+- `IdealLens`: a perfect thin lens on a plane (`core.interactions.Focus`).
 """
 import copy
 import math
@@ -20,8 +21,8 @@ import math
 import torch
 
 from . import _checks, kernels, materials
-from .interactions import INTERACTIONS, Absorb, fresnel_choice, refract_rows
-from .surfaces import Circular, Plane, Rectangular
+from .interactions import INTERACTIONS, Absorb, Focus, fresnel_choice, refract_rows
+from .surfaces import Circular, Openings, Plane, Rectangular
 from .surfaces.base import make_hit
 from .surfaces.cylinder import Cylinder
 from .surfaces.sag import Sag
@@ -96,14 +97,106 @@ class Element:
 
 class Stop(Element):
     """An aperture stop: the plane through `center` with `normal`, absorbing every ray
-    outside its opening (a circle of `diameter`, or a `size = (w, h)` rectangle)."""
+    outside its opening (a circle of `diameter`, a `size = (w, h)` rectangle) or openings.
 
-    def __init__(self, name, center, normal, diameter=None, size=None, up=None, color=None):
-        if (diameter is None) == (size is None):
-            raise ValueError(f"{name}: give a stop either 'diameter' or 'size', not {'both' if diameter else 'neither'}")
-        opening = Circular(diameter / 2, outside=True) if diameter is not None else Rectangular(*size, outside=True)
+    openings: several openings in the stop's plane (x along `right = up x normal`, y along
+    `up`, as `Plane` frames them), each `{"center": [x, y], "size": [w, h]}` (a rectangle)
+    or `{"center": [x, y], "diameter": D}` (a circle): a ray passes where it is inside any
+    of them. Give exactly one of `diameter`, `size` and `openings`. Openings must not
+    overlap (`openings[0] and openings[1] overlap`); a wrong opening is a ValueError naming
+    it (`name: openings[1].size: ...`). Drawn as a plate with exact holes."""
+
+    def __init__(self, name, center, normal, diameter=None, size=None, up=None, color=None, openings=None):
+        given = [key for key, value in (("diameter", diameter), ("size", size), ("openings", openings)) if value is not None]
+        if len(given) != 1:
+            raise ValueError(f"{name}: give a stop exactly one of 'diameter', 'size' or 'openings', "
+                             f"not {' and '.join(repr(k) for k in given) if given else 'none'}")
+        if openings is not None:
+            opening = _openings(name, openings)
+        elif diameter is not None:
+            opening = Circular(diameter / 2, outside=True)
+        else:
+            opening = Rectangular(*size, outside=True)
         super().__init__(name, Plane(center, normal, aperture=opening, up=up), Absorb(), color=color)
         self.opening = opening
+
+
+def _pair(value, key, positive=False):
+    """Two finite numbers (> 0 with `positive`) from a list or tuple, or a ValueError naming `key`."""
+    ok = isinstance(value, (list, tuple)) and len(value) == 2 and all(
+        not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) and (v > 0 or not positive) for v in value)
+    if not ok:
+        raise ValueError(f"{key}: expected two {'numbers > 0' if positive else 'finite numbers'}, got {value!r}")
+    return float(value[0]), float(value[1])
+
+
+def _openings(name, openings):
+    """A stop's `openings` (dicts with `center` and `size` or `diameter`) as an inverted
+    `Openings` aperture; errors name the stop and `openings[i].key`."""
+    if not isinstance(openings, (list, tuple)) or not openings:
+        raise ValueError(f"{name}: openings: expected a non-empty list of openings "
+                         f"({{'center': [x, y], 'size': [w, h]}} or {{'center': [x, y], 'diameter': D}}), got {openings!r}")
+    placed = []
+    for i, item in enumerate(openings):
+        key = f"{name}: openings[{i}]"
+        if not isinstance(item, dict):
+            raise ValueError(f"{key}: expected a dict with 'center' and 'size' (a rectangle) or 'diameter' (a circle), got {item!r}")
+        unknown = sorted(set(item) - {"center", "size", "diameter"})
+        if unknown:
+            raise ValueError(f"{key}.{unknown[0]}: unknown key; expected center, and size (a rectangle) or diameter (a circle)")
+        if "center" not in item:
+            raise ValueError(f"{key}.center: missing (required: [x, y] in the stop's plane)")
+        center = _pair(item["center"], f"{key}.center")
+        if ("size" in item) == ("diameter" in item):
+            raise ValueError(f"{key}: give an opening either 'size' [w, h] (a rectangle) or 'diameter' (a circle), "
+                             f"not {'both' if 'size' in item else 'neither'}")
+        if "size" in item:
+            shape = Rectangular(*_pair(item["size"], f"{key}.size", positive=True))
+        else:
+            d = item["diameter"]
+            if isinstance(d, bool) or not isinstance(d, (int, float)) or not (math.isfinite(d) and d > 0):
+                raise ValueError(f"{key}.diameter: expected a number > 0, got {d!r}")
+            shape = Circular(d / 2)
+        placed.append((shape, center))
+    try:
+        return Openings(placed, outside=True)
+    except ValueError as error:
+        raise ValueError(f"{name}: {error}") from None
+
+
+class IdealLens(Element):
+    """A perfect thin lens: the plane through `center` with `normal` (a disc of `diameter`,
+    infinite if None) where every ray turns as an aberration-free lens of `focal_length`
+    f turns it (`core.interactions.Focus`): f > 0 converging, f < 0 diverging (a number or
+    a 0-d tensor, differentiable; 0 is a ValueError). Rays pass from either side; the
+    medium does not change. In a coherent trace it adds the optical path that makes every
+    plane wave's rays meet at their focus in phase. Drawn as a clear disc (a square of
+    `detail` where infinite)."""
+
+    def __init__(self, name, center, normal, focal_length, diameter=None, up=None, color=None):
+        if diameter is not None:
+            if isinstance(diameter, bool) or not isinstance(diameter, (int, float)) or not (math.isfinite(diameter) and diameter > 0):
+                raise ValueError(f"{name}: diameter: expected a number > 0 or None (infinite), got {diameter!r}")
+        try:
+            focus = Focus(focal_length)
+        except ValueError as error:
+            raise ValueError(f"{name}: {error}") from None
+        surface = Plane(center, normal, aperture=None if diameter is None else Circular(diameter / 2), up=up)
+        super().__init__(name, surface, focus.on(surface), color=IDEAL_LENS_TINT if color is None else color)
+        self.diameter = None if diameter is None else float(diameter)
+
+    @property
+    def focal_length(self):
+        return self.interaction.focal_length
+
+    def drawables(self, detail=None):
+        """The disc (or square) in a clear glass for the render: the lens bends light only
+        in the trace; the drawn index is 1, so the render shows it tinted without bending."""
+        return [(self.name, IDEAL_LENS_DRAWN, self.surface.tessellate(detail))]
+
+
+IDEAL_LENS_DRAWN = materials.Constant(1.0)  # an ideal lens's drawn glass: clear, no refraction in the render
+IDEAL_LENS_TINT = (0.8, 0.92, 1.0)  # its default tint: a pale blue glass
 
 
 class Lens(Element):

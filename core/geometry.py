@@ -1,5 +1,6 @@
 """Pure geometry shared by the core and the Blender bridge: frames, rectangles, prisms,
 icospheres and solids of revolution. Torch only; float64 unless told otherwise."""
+import bisect
 import math
 
 import torch
@@ -133,3 +134,173 @@ def revolve(profile, normals=None, segments=128):
             keep = (tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])
             faces.append(tri[keep])
     return torch.cat(vertices), torch.cat(faces), (torch.cat(vertex_normals) if normals is not None else None)
+
+
+def plate_with_holes(half_width, half_height, rectangles=(), circles=(), segments=64, names=None):
+    """A flat `2 half_width x 2 half_height` plate centred at the origin of the (x, y) plane
+    with exact holes: `(vertices [V, 2], faces [F, 3])` in float64, every triangle wound
+    counter-clockwise (its normal +z) and no two overlapping.
+
+    rectangles: `(x0, x1, y0, y1)` boxes; circles: `(cx, cy, r)`. Holes may touch but
+    not overlap, and each circle's bounding square must overlap no other hole or square
+    (ValueError naming them: `names`, in the order of `rectangles + circles`, default
+    `holes[i]`).
+
+    The plate is a non-uniform grid whose lines are the plate's and every hole's edges
+    (a circle counting as its bounding square); the cells outside every box are kept. Each
+    circle's square minus its disc is a ring of quads between `segments` points on the
+    circle (a multiple of 8: the square's corners are among them) and the points of the
+    square at the same angles, plus the grid's own lines where they meet the square. A
+    cell with such points on its edges is a fan about its centre: no vertex of one
+    triangle lies inside another's edge (no T-junctions)."""
+    segments = int(segments)
+    if segments < 8 or segments % 8:
+        raise ValueError(f"segments: expected a multiple of 8 (>= 8), got {segments}")
+    X, Y = float(half_width), float(half_height)
+    boxes = [tuple(float(v) for v in b) for b in rectangles]
+    circles = [tuple(float(v) for v in c) for c in circles]
+    squares = [(cx - r, cx + r, cy - r, cy + r) for cx, cy, r in circles]
+    every = boxes + squares
+    names = [f"holes[{i}]" for i in range(len(every))] if names is None else list(names)
+    for i, a in enumerate(every):
+        if not (a[0] < a[1] and a[2] < a[3]):
+            raise ValueError(f"{names[i]}: expected a box with x0 < x1 and y0 < y1, got {list(a)}")
+        if a[0] < -X or a[1] > X or a[2] < -Y or a[3] > Y:
+            raise ValueError(f"{names[i]}: {list(a)} reaches beyond the plate (+-{X:g}, +-{Y:g})")
+        for j in range(i):
+            b = every[j]
+            if a[0] < b[1] and b[0] < a[1] and a[2] < b[3] and b[2] < a[3]:
+                raise ValueError(f"{names[j]} and {names[i]}: cannot be drawn: a circle is drawn as a ring in its bounding "
+                                 "square, which must be clear of the other openings and their squares")
+    # Edges within rounding of each other (0.3 + 1.0 and 1.4 - 0.1) are one grid line: no
+    # sliver cells between them.
+    tolerance = 1e-9 * max(X, Y)
+    snap_x = _snap([-X, X, *(v for b in every for v in b[:2])], tolerance)
+    snap_y = _snap([-Y, Y, *(v for b in every for v in b[2:])], tolerance)
+    every = [(snap_x[b[0]], snap_x[b[1]], snap_y[b[2]], snap_y[b[3]]) for b in every]
+    squares = every[len(boxes):]
+    xs, ys = sorted(set(snap_x.values())), sorted(set(snap_y.values()))
+    nx, ny = len(xs), len(ys)
+    ix, iy = {x: i for i, x in enumerate(xs)}, {y: j for j, y in enumerate(ys)}
+    extra = {}  # points off the grid (the rings' own points, the circles' points) -> id after the grid's
+
+    def vertex(x, y):
+        """The id of a point: grid point (i, j) is i * ny + j, the others follow."""
+        if x in ix and y in iy:
+            return ix[x] * ny + iy[y]
+        if (x, y) not in extra:
+            extra[(x, y)] = nx * ny + len(extra)
+        return extra[(x, y)]
+
+    # Each circle's ring: its own points at `segments` angles (corners included) and the
+    # grid lines crossing its square's sides, in order of angle about the centre.
+    on_edge = {}  # (axis, value) -> the coordinates along that grid line of the ring points on it
+    special = set()  # the cells with ring points inside their edges: fans
+    rings = []
+    angles = [2 * math.pi * k / segments for k in range(segments)]
+    sets = []
+    for (cx, cy, r), (x0, x1, y0, y1) in zip(circles, squares):
+        found = set()
+        for t in angles:
+            c, s = math.cos(t), math.sin(t)
+            m = max(abs(c), abs(s))
+            k = round(t / (math.pi / 4))
+            if abs(t - k * math.pi / 4) < 1e-12 and k % 2:  # a corner: exactly the square's own
+                found.add((x1 if c > 0 else x0, y1 if s > 0 else y0))
+            elif abs(c) >= abs(s):
+                found.add((x1 if c > 0 else x0, _nearest(ys, cy + r * s / m, tolerance)))
+            else:
+                found.add((_nearest(xs, cx + r * c / m, tolerance), y1 if s > 0 else y0))
+        for x in xs:
+            if x0 < x < x1:
+                found.update(((x, y0), (x, y1)))
+        for y in ys:
+            if y0 < y < y1:
+                found.update(((x0, y), (x1, y)))
+        sets.append(found)
+        for x, y in found:
+            if x in (x0, x1) and y not in iy:
+                on_edge.setdefault(("x", x), set()).add(y)
+            if y in (y0, y1) and x not in ix:
+                on_edge.setdefault(("y", y), set()).add(x)
+    for (cx, cy, r), (x0, x1, y0, y1), found in zip(circles, squares, sets):
+        # the points of squares that share a side with this one: on its ring too
+        for x in (x0, x1):
+            found.update((x, y) for y in on_edge.get(("x", x), ()) if y0 < y < y1)
+        for y in (y0, y1):
+            found.update((x, y) for x in on_edge.get(("y", y), ()) if x0 < x < x1)
+        rings.append((cx, cy, r, sorted(found, key=lambda p: math.atan2(p[1] - cy, p[0] - cx) % (2 * math.pi))))
+    for (axis, value), along in on_edge.items():
+        for u in along:
+            if axis == "x":
+                j = bisect.bisect_left(ys, u) - 1
+                special.update((i, j) for i in (ix[value] - 1, ix[value]) if 0 <= i < nx - 1)
+            else:
+                i = bisect.bisect_left(xs, u) - 1
+                special.update((i, j) for j in (iy[value] - 1, iy[value]) if 0 <= j < ny - 1)
+    covered = torch.zeros(nx - 1, ny - 1, dtype=torch.bool)
+    for b in every:
+        covered[ix[b[0]]:ix[b[1]], iy[b[2]]:iy[b[3]]] = True
+    fans = torch.zeros_like(covered)
+    for i, j in special:
+        fans[i, j] = True
+    # the plain cells: two triangles each, all at once
+    i, j = (~covered & ~fans).nonzero().unbind(1)
+    v00, v10, v11, v01 = i * ny + j, (i + 1) * ny + j, (i + 1) * ny + j + 1, i * ny + j + 1
+    faces = [torch.stack((v00, v10, v11), 1), torch.stack((v00, v11, v01), 1)]
+    more = []
+    for i, j in sorted(special):
+        if covered[i, j]:
+            continue
+        a0, a1, b0, b1 = xs[i], xs[i + 1], ys[j], ys[j + 1]
+        # the cell's boundary, counter-clockwise, with the ring points inside its edges
+        bottom = sorted(x for x in on_edge.get(("y", b0), ()) if a0 < x < a1)
+        right = sorted(y for y in on_edge.get(("x", a1), ()) if b0 < y < b1)
+        top = sorted((x for x in on_edge.get(("y", b1), ()) if a0 < x < a1), reverse=True)
+        left = sorted((y for y in on_edge.get(("x", a0), ()) if b0 < y < b1), reverse=True)
+        loop = ([(a0, b0)] + [(x, b0) for x in bottom] + [(a1, b0)] + [(a1, y) for y in right] + [(a1, b1)]
+                + [(x, b1) for x in top] + [(a0, b1)] + [(a0, y) for y in left])
+        ids = [vertex(*p) for p in loop]
+        centre = vertex(0.5 * (a0 + a1), 0.5 * (b0 + b1))
+        more += [(centre, ids[k], ids[(k + 1) % len(ids)]) for k in range(len(ids))]
+    for cx, cy, r, ordered in rings:
+        inner = []
+        for x, y in ordered:
+            dx, dy = x - cx, y - cy
+            length = math.hypot(dx, dy)
+            px, py = cx + r * dx / length, cy + r * dy / length
+            if math.hypot(px - x, py - y) <= tolerance:  # where the circle touches its square
+                px, py = x, y
+            inner.append(vertex(px, py))
+        outer = [vertex(x, y) for x, y in ordered]
+        n = len(ordered)
+        for k in range(n):
+            q = (k + 1) % n
+            # where the circle touches its square (0, 90, 180, 270 degrees) a quad is a triangle
+            more += [t for t in ((inner[k], outer[k], outer[q]), (inner[k], outer[q], inner[q])) if len(set(t)) == 3]
+    faces = torch.cat(faces + [torch.tensor(more, dtype=torch.long).reshape(-1, 3)])
+    grid = torch.stack((torch.tensor(xs, dtype=torch.float64).repeat_interleave(ny), torch.tensor(ys, dtype=torch.float64).repeat(nx)), 1)
+    points = torch.cat((grid, torch.tensor(list(extra), dtype=torch.float64).reshape(-1, 2)))
+    used, faces = torch.unique(faces, return_inverse=True)  # the grid points inside holes are left out
+    return points[used], faces
+
+
+def _snap(values, tolerance):
+    """Each value -> the smallest of the run of sorted values within `tolerance` of their
+    neighbours that it belongs to."""
+    out, first, last = {}, None, None
+    for v in sorted(values):
+        if last is None or v - last > tolerance:
+            first = v
+        out[v] = first
+        last = v
+    return out
+
+
+def _nearest(lines, value, tolerance):
+    """`value`, or the grid line within `tolerance` of it (one point, not two a rounding apart)."""
+    k = bisect.bisect_left(lines, value)
+    for line in lines[max(k - 1, 0):k + 1]:
+        if abs(line - value) <= tolerance:
+            return line
+    return value

@@ -1,11 +1,13 @@
 """What happens where a ray meets an element: small interaction objects.
 
-Each has a `kind` ('refract', 'reflect', 'absorb', 'detect') and `apply(bounce, rows)`,
-which reads the rays and hits of `rows` (indices into the bounce's rays) and writes what
-becomes of them into the bounce (`core.tracer.Bounce`): new directions, media, whether
-they go on, and the power they leave with the tracer's accounts. The trace loop knows
-only this interface.
+Each has a `kind` ('refract', 'reflect', 'absorb', 'detect', 'focus': an ideal lens) and
+`apply(bounce, rows)`, which reads the rays and hits of `rows` (indices into the bounce's
+rays) and writes what becomes of them into the bounce (`core.tracer.Bounce`): new
+directions, media, whether they go on, and the power they leave with the tracer's
+accounts. The trace loop knows only this interface.
 """
+import math
+
 import torch
 
 from . import kernels
@@ -101,6 +103,7 @@ class Reflect(Interaction):
 
     def apply(self, bounce, rows, hit):
         bounce.set(rows, direction=kernels.reflect_direction(bounce.direction.index_select(0, rows), hit.normal))
+        bounce.add_phase(rows, math.pi)  # a perfect conductor's r = -1 (coherent traces)
 
 
 class Absorb(Interaction):
@@ -125,7 +128,82 @@ class Detect(Interaction):
 
     def apply(self, bounce, rows, hit):
         bounce.stop(rows, "detected")
-        bounce.tracer.detect(self.detector, rows, hit.point, bounce.power_of(rows))
+        bounce.tracer.detect(self.detector, rows, hit.point, bounce.power_of(rows), bounce)
+
+
+def ideal_lens_bend(points, directions, center, normal, focal_length):
+    """A perfect thin lens of focal length f at the plane through `center` [3] with
+    `normal` [3]: the rays of unit `directions` [k, 3] meeting it at `points` [k, 3] ->
+    `(directions [k, 3], delta_opl [k])`. Torch only: differentiable in everything.
+
+    Per ray the lens axis `a` is the normal oriented along its travel (rays come from
+    either side). The ray's focus on the back focal plane is F = C + f (d_perp / (d.a) + a)
+    = C + f d / (d.a), where the undeviated chief ray through the centre C with the same
+    direction meets that plane. f > 0: the ray goes on towards F; f < 0: away from the
+    virtual F (in front of the lens), along P - F.
+
+    delta_opl, the optical path the lens adds (geometric; times the index around it for
+    the optical path), with s = sign(f):  Delta(P) = s (|F - C| - |F - P|) - d.(P - C).
+    f > 0: a plane wave of direction d reaches P with path d.(P - C) (from its wavefront
+    through C), then |F - P| to F: d.(P - C) + Delta + |F - P| = |F - C| for every P, so
+    its rays arrive at F in phase (perfect imaging, at any tilt). f < 0: after the lens
+    the wave should be a sphere about the virtual F: the path at a point Q = P + t u of the
+    outgoing ray (u = (P - F) / |P - F|, so |Q - F| = |P - F| + t) must be K + |Q - F|;
+    with d.(P - C) + Delta + t = K + |P - F| + t and K = -|F - C| (Delta(C) = 0):
+    Delta = |F - P| - |F - C| - d.(P - C), the expression above with s = -1. Either way
+    Delta(C) = 0: the chief ray's path is unchanged."""
+    f = torch.as_tensor(focal_length, dtype=directions.dtype, device=directions.device)
+    center = center.to(directions.dtype)
+    normal = normal.to(directions.dtype)
+    d = directions
+    dn = kernels.dot3(d, normal)
+    side = torch.where(dn < 0, -torch.ones_like(dn), torch.ones_like(dn))
+    along = (dn * side).unsqueeze(-1)  # d.a > 0
+    focus = center + f * d / along  # C + f (d_perp / (d.a) + a)
+    sign = torch.sign(f)
+    towards = sign * (focus - points)
+    out = kernels.normalize(towards)
+    delta = sign * (kernels.safe_norm(focus - center) - kernels.safe_norm(focus - points)) - kernels.dot3(d, points - center)
+    return out, delta
+
+
+class Focus(Interaction):
+    """A perfect thin lens of `focal_length` f (a number or a 0-d tensor; > 0 converging,
+    < 0 diverging, 0 a ValueError) on a plane surface (its `point` and `normal`): every
+    ray is turned towards (away from) its point of the back focal plane and, where the
+    trace tracks optical paths, given the path that makes the lens perfect
+    (`ideal_lens_bend`, times the index of the medium around it). The medium is unchanged."""
+
+    kind = "focus"
+
+    def __init__(self, focal_length, center=None, normal=None):
+        if isinstance(focal_length, torch.Tensor):
+            if focal_length.numel() != 1 or not focal_length.is_floating_point():
+                raise ValueError(f"focal_length: expected a non-zero number or a 0-d float tensor, got {focal_length!r}")
+            value = float(focal_length.detach())
+            focal_length = focal_length.reshape(())
+        elif isinstance(focal_length, bool) or not isinstance(focal_length, (int, float)):
+            raise ValueError(f"focal_length: expected a non-zero number, got {focal_length!r}")
+        else:
+            value = focal_length = float(focal_length)
+        if not math.isfinite(value) or value == 0:
+            raise ValueError(f"focal_length: expected a finite non-zero number (> 0 converging, < 0 diverging), got {value!r}")
+        self.focal_length, self.center, self.normal = focal_length, center, normal
+
+    def on(self, surface):
+        return Focus(self.focal_length, surface.point, surface.normal)
+
+    def bend(self, points, directions):
+        """`ideal_lens_bend` at this lens: `(directions [k, 3], delta_opl [k])`."""
+        return ideal_lens_bend(points, directions, self.center, self.normal, self.focal_length)
+
+    def apply(self, bounce, rows, hit):
+        direction, delta = self.bend(hit.point, bounce.direction.index_select(0, rows))
+        bounce.set(rows, direction=direction, leaving=hit.index)
+        bounce.add_path(rows, bounce.index(rows) * delta)
+
+    def __repr__(self):
+        return f"Focus({float(torch.as_tensor(self.focal_length).detach()):g})"
 
 
 INTERACTIONS = {"refract": Refract, "reflect": Reflect, "absorb": Absorb, "detect": Detect}

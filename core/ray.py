@@ -15,6 +15,12 @@ class Rays:
     `wavelength` (nm) when a material disperses or a source is spectral, `power` when a
     detector reads it, `opl` (optical path length, the phase of coherent rays) when
     something coherent reads it. `None` means "not tracked", never zero.
+
+    Coherent rays also carry their ray tube (what a ray's amplitude is spread over):
+    `area`, the tube's cross-section at the origin, and `spread`, its solid angle; at a
+    geometric length L from the origin the cross-section is (sqrt(area) + sqrt(spread) L)^2
+    (a collimated grid: the cell's area and no spread; a point source: no area and the
+    solid angle per ray).
     """
 
     origin: torch.Tensor
@@ -22,6 +28,8 @@ class Rays:
     wavelength: Optional[torch.Tensor] = None
     power: Optional[torch.Tensor] = None
     opl: Optional[torch.Tensor] = None
+    area: Optional[torch.Tensor] = None
+    spread: Optional[torch.Tensor] = None
 
     def __post_init__(self):
         for name in ("origin", "direction"):
@@ -30,7 +38,7 @@ class Rays:
                 raise _checks.shape_error(f"Rays.{name}", "[m, 3]", value)
         if self.origin.shape[0] != self.direction.shape[0]:
             raise ValueError(f"Rays: origin has {self.origin.shape[0]} rows, direction {self.direction.shape[0]}")
-        for name in ("wavelength", "power", "opl"):
+        for name in ("wavelength", "power", "opl", "area", "spread"):
             value = getattr(self, name)
             if value is not None and (value.ndim != 1 or value.shape[0] != len(self)):
                 raise _checks.shape_error(f"Rays.{name}", f"[{len(self)}]", value)

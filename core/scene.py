@@ -11,7 +11,7 @@ import torch
 
 from .elements import Element, Lens, Stop  # noqa: F401  (re-exported)
 from .ray import Rays
-from .tracer import Paths, TraceResult, trace  # noqa: F401  (re-exported)
+from .tracer import UNITS_PER_MM, Paths, TraceResult, trace  # noqa: F401  (re-exported)
 
 
 @dataclass
@@ -69,20 +69,22 @@ class Scene:
         if not self.sources:
             raise ValueError("sources: the scene has no light source")
         track = self.dispersive or self.absorption
+        coherent = dict(coherent=True, per_unit=UNITS_PER_MM[self.unit]) if self.coherent else {}
         stop = self.ray_count() if stop is None else stop
         batches, offset = [], 0
         for s in self.sources:
             n = s.emitted()
             lo, hi = max(start - offset, 0), min(stop - offset, n)
             if lo < hi:
-                batches.append(s.emit(dtype, device, track_wavelength=track, start=lo, stop=hi))
+                batches.append(s.emit(dtype, device, track_wavelength=track, start=lo, stop=hi, **coherent))
             offset += n
         if not batches:
             raise ValueError(f"start, stop: expected a range within 0..{self.ray_count()}, got {start}, {stop}")
         if len(batches) == 1:
             return batches[0]
         cat = lambda name: None if getattr(batches[0], name) is None else torch.cat([getattr(b, name) for b in batches])
-        return Rays(cat("origin"), cat("direction"), wavelength=cat("wavelength"), power=cat("power"))
+        return Rays(cat("origin"), cat("direction"), wavelength=cat("wavelength"), power=cat("power"), opl=cat("opl"),
+                    area=cat("area"), spread=cat("spread"))
 
     def drawn_rays(self, k):
         """Ids `[min(k, ray_count())]` (sorted) of `k` emitted rays to draw, for

@@ -16,7 +16,7 @@ from . import materials
 from .expressions import FUNCTIONS, RESERVED, ExpressionError, compile_expression
 from .detector import Detector
 from .interactions import INTERACTIONS
-from .elements import Element, Lens, Stop
+from .elements import Element, IdealLens, Lens, Stop
 from .scene import Light, Scene
 from .sources import MAX_RAYS, CollimatedSource, ConeSource, PointSource
 from .geometry import prism_triangles, rectangle_triangles
@@ -370,10 +370,72 @@ def _lens(reader, name, color):
 def _stop(reader, name, color):
     diameter = reader.get("diameter", "number", low=0.0, low_open=True)
     size = reader.get("size", "vector", size=2, low=0.0, low_open=True)
-    if (diameter is None) == (size is None):
-        raise reader.context.error(reader.key("diameter"), "give a stop either 'diameter' or 'size' [w, h] (its opening)",
+    openings = _openings(reader) if reader.has("openings") else None
+    reader.used.add("openings")
+    given = [key for key, value in (("diameter", diameter), ("size", size), ("openings", openings)) if value is not None]
+    if len(given) != 1:
+        if given:
+            raise reader.context.error(reader.key(given[1]), f"give a stop exactly one of 'diameter', 'size' [w, h] or "
+                                       f"'openings' (its opening), not both {given[0]!r} and {given[1]!r}")
+        raise reader.context.error(reader.key("diameter"), "give a stop either 'diameter', 'size' [w, h] or 'openings' (its opening)",
                                    anchor=reader.path)
-    return Stop(name, reader.get("center", "vector", required=True), _direction(reader, "normal"), diameter, size, reader.get("up", "vector"), color)
+    center, normal, up = reader.get("center", "vector", required=True), _direction(reader, "normal"), reader.get("up", "vector")
+    try:
+        return Stop(name, center, normal, diameter, size, up, color, openings=openings)
+    except ValueError as error:
+        raise _element_error(reader, name, error) from None
+
+
+def _element_error(reader, name, error):
+    """A ValueError of an element's constructor ('name: key: message', the key possibly
+    `openings[1].size`) as a SceneFileError naming the key path in the file."""
+    text = str(error)
+    text = text[len(name) + 2:] if text.startswith(name + ": ") else text
+    key, _, rest = text.partition(": ")
+    if re.fullmatch(r"[a-z_]+(\[\d+\])?(\.[a-z_]+)?", key):
+        return reader.context.error(reader.key(key), rest)
+    if re.match(r"openings\[\d+\] and openings\[\d+\]", text):  # two openings overlap
+        return reader.context.error(reader.key("openings"), text)
+    return reader.context.error(reader.path, text)
+
+
+def _openings(reader):
+    """A stop's `openings`: an array of inline tables `{ center = [x, y], size = [w, h] }`
+    or `{ center = [x, y], diameter = D }`; errors name `element[i].openings[j].key`."""
+    key = reader.key("openings")
+    value = reader.table["openings"]
+    example = "{ center = [x, y], size = [w, h] } or { center = [x, y], diameter = D }"
+    if not isinstance(value, list) or not value:
+        raise reader.context.error(key, f"expected a non-empty array of inline tables such as {example}, got {_describe(value)}")
+    out = []
+    for j, table in enumerate(value):
+        item = _Reader(table, f"{key}[{j}]", reader.context) if isinstance(table, dict) else None
+        if item is None:
+            raise reader.context.error(f"{key}[{j}]", f"expected an inline table such as {example}, got {_describe(table)}")
+        center = item.get("center", "vector", required=True, size=2)
+        size = item.get("size", "vector", size=2, low=0.0, low_open=True)
+        diameter = item.get("diameter", "number", low=0.0, low_open=True)
+        item.done()
+        if (size is None) == (diameter is None):
+            raise reader.context.error(item.key("size" if size is not None else ""),
+                                       "give an opening either 'size' [w, h] (a rectangle) or 'diameter' (a circle), "
+                                       f"not {'both' if size is not None else 'neither'}")
+        out.append({"center": center, "size": size} if size is not None else {"center": center, "diameter": diameter})
+    return out
+
+
+def _ideal_lens(reader, name, color):
+    center = reader.get("center", "vector", required=True)
+    normal = _direction(reader, "normal")
+    focal_length = reader.get("focal_length", "number", required=True)
+    if focal_length == 0:
+        reader.fail("focal_length", "a non-zero number (> 0 converging, < 0 diverging)", 0.0)
+    diameter = reader.get("diameter", "number", low=0.0, low_open=True)
+    up = reader.get("up", "vector")
+    try:
+        return IdealLens(name, center, normal, focal_length, diameter, up, color)
+    except ValueError as error:
+        raise _element_error(reader, name, error) from None
 
 
 # ------------------------------------------------------- implicit, parametric, height fields
@@ -634,7 +696,7 @@ SURFACE_SHAPES = {"sphere": _sphere, "plane": _plane, "rectangle": _rectangle, "
                   "planar_mesh": _planar_mesh, "implicit": _implicit, "parametric": _parametric, "heightfield": _heightfield,
                   "torus": _torus, "superellipsoid": _superellipsoid, "gyroid": _gyroid, "revolution": _revolution,
                   "zernike": _zernike}
-ELEMENT_SHAPES = {"lens": _lens, "stop": _stop}
+ELEMENT_SHAPES = {"lens": _lens, "stop": _stop, "ideal_lens": _ideal_lens}
 SHAPES = tuple(SURFACE_SHAPES) + tuple(ELEMENT_SHAPES)
 
 
@@ -657,9 +719,15 @@ def _element(reader, index):
 
 def _source(reader):
     kind = reader.get("type", "choice", required=True, choices=("point", "cone", "collimated"))
+    power = reader.get("power", "number", low=0.0)
+    amplitude = reader.get("amplitude", "number", low=0.0)
+    if power is not None and amplitude is not None:
+        raise reader.context.error(reader.key("amplitude"), "give either 'amplitude' or 'power' (the amplitude squared), "
+                                   "not both 'amplitude' and 'power'")
+    power = amplitude * amplitude if amplitude is not None else (1.0 if power is None else power)
     common = dict(rays=reader.get("rays", "integer", default=1000, low=1, high=MAX_RAYS),
                   wavelength=reader.get("wavelength", "number", default=550.0, low=100.0, high=20000.0),
-                  power=reader.get("power", "number", default=1.0, low=0.0))
+                  power=power, phase=reader.get("phase", "number", default=0.0))
     if kind == "point":
         source = PointSource(reader.get("position", "vector", required=True), **common)
     elif kind == "cone":
@@ -713,6 +781,7 @@ def parse_scene(data, filename=None, text=None):
     absorption = head.get("absorption", "boolean", default=False)
     seed = head.get("seed", "integer", default=0, low=0)
     unit = head.get("unit", "choice", default="mm", choices=("mm", "um", "cm", "m", "in"))
+    coherent = head.get("coherent", "boolean", default=False)
     head.done()
     for table, kind in (("source", "array"), ("element", "array"), ("light", "array")):
         if table in data and not (isinstance(data[table], list) and all(isinstance(t, dict) for t in data[table])):
@@ -726,10 +795,12 @@ def parse_scene(data, filename=None, text=None):
         r = _Reader(data["detector"], "detector", context)
         normal = _direction(r, "normal")
         resolution = tuple(r.get("resolution", "vector", default=[128, 128], size=2, integer=True, low=1))
+        field = r.get("field", "choice", choices=Detector.FIELDS)
+        huygens_distance = r.get("huygens_distance", "number", low=0.0, low_open=True)
         try:
             detector = Detector(r.get("center", "vector", required=True), normal,
                                 r.get("size", "vector", required=True, size=2, low=0.0, low_open=True),
-                                resolution, up=r.get("up", "vector"))
+                                resolution, up=r.get("up", "vector"), field=field, huygens_distance=huygens_distance)
         except ValueError as error:
             key = str(error).split(":")[0]
             raise context.error(f"detector.{key}", str(error).split(": ", 1)[-1]) from None
@@ -757,7 +828,7 @@ def parse_scene(data, filename=None, text=None):
             r.fail("world_up", "a non-zero vector", list(render["world_up"]))
         r.done()
     return Scene(sources, elements, detector, camera, lights, ambient, max_bounces, name, render, fresnel, absorption, seed, unit,
-                 fresnel_mode)
+                 fresnel_mode, coherent=coherent)
 
 
 def load_scene(filename):

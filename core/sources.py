@@ -155,12 +155,28 @@ class _Source:
             raise ValueError(f"start, stop: expected 0 <= start <= stop <= {n}, got {start}, {stop}")
         return start, stop
 
-    def _rays(self, origin, direction, track_wavelength):
+    def tube(self):
+        """`(area, spread)` of each ray's tube at its origin (see `core.ray.Rays`): a point
+        or cone source's solid angle per ray, no area."""
+        half = math.radians(self.half_angle)
+        return 0.0, 2.0 * math.pi * (1.0 - math.cos(half)) / self.emitted()
+
+    def _rays(self, origin, direction, track_wavelength, coherent=False, per_unit=1.0):
+        """Rays from `origin` along `direction`. `coherent`: with their wavelength, their
+        tube and the source's phase as a starting optical path (phase lambda / 2 pi, in
+        scene units: `per_unit` scene units per mm)."""
         m = direction.shape[0]
+        like = dict(dtype=direction.dtype, device=direction.device)
         origin = origin.expand(m, 3)
-        power = torch.full((m,), self.power / self.emitted(), dtype=direction.dtype, device=direction.device)
-        wavelength = torch.full((m,), self.wavelength, dtype=direction.dtype, device=direction.device) if track_wavelength else None
-        return Rays(origin.contiguous(), direction.contiguous(), wavelength=wavelength, power=power)
+        power = torch.full((m,), self.power / self.emitted(), **like)
+        wavelength = torch.full((m,), self.wavelength, **like) if track_wavelength or coherent else None
+        if not coherent:
+            return Rays(origin.contiguous(), direction.contiguous(), wavelength=wavelength, power=power)
+        area, spread = self.tube()
+        start = self.phase / (2.0 * math.pi) * self.wavelength * 1e-6 * per_unit
+        return Rays(origin.contiguous(), direction.contiguous(), wavelength=wavelength, power=power,
+                    opl=torch.full((m,), start, **like), area=torch.full((m,), area, **like),
+                    spread=torch.full((m,), spread, **like))
 
     def set_count(self, rays):
         """Emit `rays` rays from now on (checked as the constructor checks it)."""
@@ -181,14 +197,17 @@ class _Source:
 class PointSource(_Source):
     """An isotropic point source: `rays` directions over the whole sphere."""
 
+    half_angle = 180.0
+
     def __init__(self, position, rays=1000, wavelength=550.0, power=1.0, phase=0.0):
         self.position = _checks.points(_checks.geometry(position, "position"), "position")[0]
         self._common(rays, wavelength, power, phase)
 
-    def emit(self, dtype=torch.float32, device="cpu", track_wavelength=False, start=0, stop=None):
+    def emit(self, dtype=torch.float32, device="cpu", track_wavelength=False, start=0, stop=None, coherent=False,
+             per_unit=1.0):
         start, stop = self._range(start, stop)
         direction = cap_directions(self.count, 180.0, [0.0, 0.0, 1.0], dtype, device, start, stop)
-        return self._rays(self.position.to(dtype=dtype, device=device), direction, track_wavelength)
+        return self._rays(self.position.to(dtype=dtype, device=device), direction, track_wavelength, coherent, per_unit)
 
 
 class ConeSource(_Source):
@@ -202,10 +221,11 @@ class ConeSource(_Source):
         self.half_angle = float(half_angle)
         self._common(rays, wavelength, power, phase)
 
-    def emit(self, dtype=torch.float32, device="cpu", track_wavelength=False, start=0, stop=None):
+    def emit(self, dtype=torch.float32, device="cpu", track_wavelength=False, start=0, stop=None, coherent=False,
+             per_unit=1.0):
         start, stop = self._range(start, stop)
         direction = cap_directions(self.count, self.half_angle, self.direction.to(dtype), dtype, device, start, stop)
-        return self._rays(self.position.to(dtype=dtype, device=device), direction, track_wavelength)
+        return self._rays(self.position.to(dtype=dtype, device=device), direction, track_wavelength, coherent, per_unit)
 
 
 def uniform_hash(index, seed, stream=0):
@@ -280,7 +300,14 @@ class CollimatedSource(_Source):
             hint = torch.tensor([0.0, 0.0, 1.0], dtype=dtype, device=device)
         return orthonormal_frame(n, hint)
 
-    def emit(self, dtype=torch.float32, device="cpu", track_wavelength=False, start=0, stop=None):
+    def tube(self):
+        """Each ray's tube: its grid cell's area, no spread (a plane wave's sample)."""
+        nx, ny = self.grid()
+        w, h = (float(v) for v in self.size)
+        return w * h / (nx * ny), 0.0
+
+    def emit(self, dtype=torch.float32, device="cpu", track_wavelength=False, start=0, stop=None, coherent=False,
+             per_unit=1.0):
         nx, ny = self.grid()
         start, stop = self._range(start, stop)
         center = self.center.to(dtype=dtype, device=device)
@@ -295,4 +322,4 @@ class CollimatedSource(_Source):
         V = (((k // nx).to(dtype) + dv) / ny - 0.5) * self.size[1].to(dtype)
         origin = center + U.reshape(-1, 1) * right + V.reshape(-1, 1) * up
         direction = n.expand(origin.shape[0], 3)
-        return self._rays(origin, direction, track_wavelength)
+        return self._rays(origin, direction, track_wavelength, coherent, per_unit)

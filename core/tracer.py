@@ -10,7 +10,12 @@ from typing import Optional
 
 import torch
 
+import dataclasses
+import math
+import warnings
+
 from . import kernels, materials
+from .interactions import Interaction
 from .ray import Rays
 
 ACCOUNTS = ("detected", "absorbed", "escaped", "lost", "reflected")  # reflected: Fresnel's R under fresnel_mode "weight"
@@ -41,12 +46,23 @@ class Paths:
 class TraceResult:
     """`image` `[H, W]` (None without a detector), `paths`, `stats`, and `spectral`: for
     rays of a few distinct wavelengths, the detector image of each `{wavelength nm: [H, W]}`
-    (their sum is `image`), else None."""
+    (their sum is `image`), else None. A coherent trace also gives `fields`: the complex
+    field of each wavelength on the detector's pixels `{wavelength nm: complex [H, W]}`,
+    scaled so that `|field|^2` is the power per pixel (`image` is the sum over wavelengths
+    of `|field|^2`: wavelengths are incoherent with each other); `field` is the one field
+    of a one-wavelength trace."""
 
     image: Optional[torch.Tensor]
     paths: Optional[Paths]
     stats: dict
     spectral: Optional[dict] = None
+    fields: Optional[dict] = None
+
+    @property
+    def field(self):
+        if self.fields is None or len(self.fields) != 1:
+            return None
+        return next(iter(self.fields.values()))
 
 
 class Media:
@@ -110,6 +126,12 @@ class Bounce:
         self.tracer.totals[account] = self.tracer.totals[account] + self.tracer.power.index_select(0, rows).sum()
         self.tracer.counts[account] += rows.numel()
 
+    def add_phase(self, rows, phase):
+        """A phase step `phase` (radians, a number or `[k]`) for the rays of `rows`, as an
+        optical path phase lambda / 2 pi (a no-op where the trace tracks no optical path)."""
+        if self.tracer.opl is not None and rows.numel():
+            self.add_path(rows, phase / (2.0 * math.pi) * self.tracer.wavelength_of_rows(rows))
+
     def add_path(self, rows, delta):
         """Optical path `delta` `[k]` (scene units; a phase step times lambda / 2 pi) added to
         the rays of `rows`, where the trace tracks optical paths (coherent scenes); a no-op
@@ -134,10 +156,22 @@ class Tracer:
         None where the rays carry none; `keep`: sorted ids of the rays whose paths are kept."""
         self.scene = scene
         self.elements = list(scene.elements)
+        self.coherent = bool(scene.coherent)
+        # A coherent scene's field on the detector: "binning" (the rays that land on each
+        # pixel add their amplitudes) or "huygens" (secondary sources on a plane before the
+        # detector, summed to every pixel); chosen by the scene where the detector leaves it.
+        self.method = None
+        if self.coherent and scene.detector is not None:
+            self.method = scene.detector.field or ("huygens" if scene.elements else "binning")
+        self.samples, self.huygens_plane = [], None
         if scene.detector is not None:
             from .elements import Element
 
-            self.elements.append(Element("detector", scene.detector, "detect"))
+            if self.method == "huygens":
+                self.huygens_plane = huygens_plane(scene)
+                self.elements.append(Element("huygens plane", self.huygens_plane, Capture()))
+            else:
+                self.elements.append(Element("detector", scene.detector, "detect"))
         if not self.elements:
             raise ValueError("elements: the scene has no optical element and no detector: nothing to trace against")
         self.media = Media(materials.Constant(scene.ambient_index))
@@ -146,6 +180,8 @@ class Tracer:
         self.dtype, self.device = dtype, device
         self.fresnel, self.absorption = scene.fresnel, scene.absorption
         self.fresnel_mode = getattr(scene, "fresnel_mode", "roulette")
+        if self.coherent and self.fresnel:  # amplitudes carry Fresnel's T; a roulette would make the field noise
+            self.fresnel_mode = "weight"
         if self.fresnel_mode not in ("roulette", "weight"):
             raise ValueError(f"fresnel_mode: expected 'roulette' or 'weight', got {self.fresnel_mode!r}")
         self.generator = torch.Generator(device=device).manual_seed(int(scene.seed)) if scene.fresnel else None
@@ -165,21 +201,30 @@ class Tracer:
         elif not self.per_ray:
             self.n_table = torch.stack([_index(mat, wavelengths) for mat in self.media.items])  # [media, wavelengths]
         self.per_unit = 1.0 / UNITS_PER_MM[scene.unit]  # mm per scene unit
+        self.unit = scene.unit
+        if self.coherent and (wavelengths is None or self.per_ray or wavelengths.numel() > SPECTRAL_MAX):
+            raise ValueError(f"rays: a coherent trace needs rays of at most {SPECTRAL_MAX} distinct wavelengths "
+                             f"(each a coherent field of its own), got "
+                             f"{'none' if wavelengths is None else 'one per ray' if self.per_ray else wavelengths.numel()}")
         self.totals = {k: torch.zeros((), dtype=dtype, device=device) for k in ACCOUNTS}
         self.counts = {k: 0 for k in ("detected", "absorbed", "escaped", "lost", "tir", "fresnel_reflected")}
         self.residual = torch.zeros((), dtype=dtype, device=device)
         self.image = None
         # One image per wavelength where there are a few (SPECTRAL_MAX), else one in all.
         groups = 1 if self.wavelengths is None or not 1 < self.wavelengths.numel() <= SPECTRAL_MAX else self.wavelengths.numel()
+        self.field = None
         if scene.detector is not None:
             width, height = scene.detector.resolution
             self.image = torch.zeros(groups, height, width, dtype=dtype, device=device)
+            if self.method == "binning":  # the real and imaginary parts of each wavelength's field
+                self.field = torch.zeros(2, groups, height, width, dtype=dtype, device=device)
         self.keep = keep
         self.segments = []
         self.escape_length = escape_length
         # Per chunk (see `begin`): ids (rows of the chunk), the first ray's id, media, and
         # per ray the column of its wavelength in the index table, its wavelength, absorption.
         self.ids = self.medium = self.keeps = self.wavelength_of = self.wavelength = self.alpha_table = None
+        self.area = self.spread = self.length = None
         self.first, self.keeps_paths = 0, False
         # Each element's bounding box (widened), or None where it has none (an infinite plane).
         self.boxes = []
@@ -209,14 +254,94 @@ class Tracer:
         """Per row, the index of its distinct wavelength (a column of the index table)."""
         return self.wavelength_of.index_select(0, self.ids.index_select(0, rows))
 
+    def wavelength_of_rows(self, rows):
+        """The wavelengths of `rows` in scene units `[k]`."""
+        return self.wavelength.index_select(0, self.ids.index_select(0, rows)) * (1e-6 / self.per_unit)
+
+    def tube_area(self, rows):
+        """The cross-section `[k]` of the ray tubes of `rows` where they are now (coherent
+        rays; see `core.ray.Rays`): the tube grows from its origin as in free space."""
+        ids = self.ids.index_select(0, rows)
+        grow = self.spread.index_select(0, ids).sqrt() * self.length.index_select(0, rows)
+        return (self.area.index_select(0, ids).sqrt() + grow) ** 2
+
+    def amplitude(self, rows, power, direction, normal):
+        """The field of `rows` times the area their tubes cover on a plane of unit `normal`:
+        sqrt(power x tube area) / |cos theta| (a tube of cross-section A carrying power p has
+        the amplitude sqrt(p / A) and covers A / |cos theta| of the plane)."""
+        cos = kernels.dot3(direction, normal.to(direction.dtype)).abs().clamp(min=1e-12)
+        return (power * self.tube_area(rows)).clamp(min=0).sqrt() / cos
+
+    def capture(self, rows, points, bounce):
+        """Keep the rays of `rows` crossing the Huygens plane at `points` as secondary sources."""
+        direction = bounce.direction.index_select(0, rows)
+        normal = self.huygens_plane.normal
+        amplitude = self.amplitude(rows, self.power.index_select(0, rows), direction, normal)
+        group = None if self.field_groups() == 1 else self.wavelength_rows(rows)
+        self.samples.append((points, amplitude, self.opl.index_select(0, rows), direction,
+                             self.tube_area(rows), group))
+        if self.keeps is not None:  # drawn: on along the geometric ray to the detector's plane
+            detector = self.scene.detector
+            den = kernels.dot3(direction, detector.normal)
+            t = kernels.dot3(detector.center - points, detector.normal) / torch.where(den == 0, 1.0, den)
+            t = torch.where((den == 0) | (t < 0), 0.0, t)
+            self.draw(rows, points, points + t.unsqueeze(-1) * direction)
+
+    def field_groups(self):
+        return self.image.shape[0]
+
+    def fields(self):
+        """The complex field of each wavelength on the detector's pixels, scaled so that
+        |field|^2 is the power per pixel: `{wavelength nm: complex [H, W]}`."""
+        detector = self.scene.detector
+        width, height = detector.resolution
+        root = (detector.size[0] * detector.size[1] / (width * height)).sqrt()
+        keys = [float(w) for w in self.wavelengths.tolist()]
+        if self.method == "binning":
+            return {w: torch.complex(re, im) / root for w, re, im in zip(keys, self.field[0], self.field[1])}
+        from . import wave
+
+        pixels = detector.pixel_centers().reshape(-1, 3)
+        normal = self.huygens_plane.normal
+        zero = torch.zeros(height, width, dtype=torch.complex128 if self.dtype == torch.float64 else torch.complex64,
+                           device=self.device)
+        out = {w: zero for w in keys}
+        if not self.samples:
+            return out
+        points, amplitude, opl, direction, area, group = (
+            None if self.samples[0][i] is None else torch.cat([x[i] for x in self.samples]) for i in range(6))
+        for g, w in enumerate(keys):
+            rows = None if group is None else (group == g).nonzero().squeeze(1)
+            if rows is not None and rows.numel() == 0:
+                continue
+            pick = (lambda v: v) if rows is None else (lambda v: v.index_select(0, rows))
+            p, d, a = pick(points), pick(direction), pick(area)
+            huygens_sampling(p, d, a, normal, pixels, w, self.unit)
+            amp = pick(amplitude)
+            field = wave.huygens(p, torch.complex(amp, torch.zeros_like(amp)), pixels, w, normal, opl=pick(opl),
+                                 unit=self.unit)
+            out[w] = field.view(height, width) * root
+        return out
+
     def uniform(self, k, like):
         return torch.rand(k, generator=self.generator, dtype=like.dtype, device=like.device)
 
-    def detect(self, detector, rows, points, power):
-        """Splat the power of `rows`, landing at `points`, into the image (of its wavelength)."""
+    def detect(self, detector, rows, points, power, bounce=None):
+        """Splat the power of `rows`, landing at `points`, into the image (of its wavelength);
+        in a coherent binning trace, their complex amplitudes into the field."""
         groups = self.image.shape[0]
         group = None if groups == 1 else self.wavelength_rows(rows)
-        self.image = self.image + detector.splat(points, power, group, groups)
+        if self.method != "binning":
+            self.image = self.image + detector.splat(points, power, group, groups)
+            return
+        direction = bounce.direction.index_select(0, rows)
+        # sqrt(p A / cos): a beam's rays, N to a pixel covering it (N A / cos = the pixel's
+        # area), then add up to the power N p the pixel receives, as incoherent binning
+        cos = kernels.dot3(direction, detector.normal.to(direction.dtype)).abs().clamp(min=1e-12)
+        amplitude = (power * self.tube_area(rows) / cos).clamp(min=0).sqrt()
+        k = 2.0 * math.pi / self.wavelength_of_rows(rows)
+        self.field = self.field + detector.splat_field(points, direction, amplitude, self.opl.index_select(0, rows), k,
+                                                       group, groups)
 
     def note_residual(self, value):
         if value is not None and value.numel():
@@ -228,6 +353,8 @@ class Tracer:
         if self.opl is not None:
             n = bounce.index(rows) if n is None else n
             self.opl = self.opl.index_put((rows,), self.opl.index_select(0, rows) + n * t, accumulate=False)
+        if self.length is not None:
+            self.length = self.length.index_put((rows,), self.length.index_select(0, rows) + t)
         if self.alpha_table is not None:
             media = bounce.medium.index_select(0, rows) if medium is None else torch.full_like(rows, medium)
             alpha = self.alpha_table[media, self.ids.index_select(0, rows)]
@@ -301,6 +428,12 @@ class Tracer:
         if self.absorption:
             self.alpha_table = torch.stack([torch.as_tensor(mat.absorption(rays.wavelength), dtype=self.dtype, device=device)
                                             .expand(m) * self.per_unit for mat in self.media.items])
+        if self.coherent:
+            if rays.opl is None or rays.area is None or rays.spread is None or rays.wavelength is None:
+                missing = [n for n in ("wavelength", "opl", "area", "spread") if getattr(rays, n) is None]
+                raise ValueError(f"rays: a coherent trace needs each ray's {', '.join(missing)} (Rays(..., wavelength=, "
+                                 "opl=, area=, spread=); a scene's sources give them)")
+            self.area, self.spread = rays.area, rays.spread
         self.keeps = None
         if self.keep is not None:
             lo, hi = (int(v) for v in torch.searchsorted(self.keep, torch.tensor([first, first + m], device=device)))
@@ -313,6 +446,7 @@ class Tracer:
         """Trace the chunk `rays` (after `begin`) to the end; returns the bounces it took."""
         self.power, self.opl = rays.power, rays.opl
         m0 = len(rays)
+        self.length = torch.zeros(m0, dtype=rays.dtype, device=rays.device) if self.coherent else None
         leaving_element = torch.full((m0,), -1, dtype=torch.long, device=self.device)
         leaving = torch.full((m0,), -1, dtype=torch.long, device=self.device)
         skipped = None
@@ -358,12 +492,100 @@ class Tracer:
                         None if rays.wavelength is None else rays.wavelength.index_select(0, live),
                         self.power.index_select(0, live), None if self.opl is None else self.opl.index_select(0, live))
             self.power, self.opl = rays.power, rays.opl
+            if self.length is not None:
+                self.length = self.length.index_select(0, live)
             leaving_element = which.index_select(0, live)
             leaving = step.leaving.index_select(0, live)
             skipped = step.skipped[:, live]
             self.medium = step.medium.index_select(0, live)
             self.ids = self.ids.index_select(0, live)
         return bounces
+
+
+class Capture(Interaction):
+    """The Huygens plane of a coherent trace: the rays stop there, each kept as a secondary
+    source (`Tracer.capture`); their power counts as detected."""
+
+    kind = "capture"
+
+    def apply(self, bounce, rows, hit):
+        bounce.stop(rows, "detected")
+        bounce.tracer.capture(rows, hit.point, bounce)
+
+
+def huygens_plane(scene):
+    """The plane on which a coherent Huygens trace samples the field: parallel to the
+    detector, on the side the light comes from, `detector.huygens_distance` before it or,
+    where that is not given, just past the element nearest the detector (past the vertices
+    of its drawing; an infinite plane, a stop, must then be parallel to the detector). Its
+    normal points to the detector. Returns a `core.surfaces.plane.Plane` with its
+    `distance` from the detector (scene units)."""
+    from .surfaces.plane import Plane
+
+    detector = scene.detector
+    n, c = detector.normal, detector.center
+    side = 1.0
+    if scene.sources:
+        origins = scene.extreme_origins(c.dtype, c.device)
+        side = 1.0 if float(((origins - c) @ n).mean()) >= 0 else -1.0
+    toward = n * side  # from the detector toward the light
+    distance = detector.huygens_distance
+    if distance is None:
+        if not scene.elements:
+            raise ValueError("detector.huygens_distance: a Huygens field needs a plane to sample; with no element "
+                             "before the detector give its distance")
+        corners = detector.corners()
+        nearest = []
+        for element in scene.elements:
+            lo, hi = (b.detach().to(c.dtype) for b in element.bounds())
+            if bool(torch.isfinite(lo).all()) and bool(torch.isfinite(hi).all()):
+                # the element's nearest point to the detector: its drawing's vertices (the
+                # bounding box is looser: a disc's box is a cube), less the drawing's error
+                reach = math.inf
+                for _, _, drawn in element.drawables():
+                    v = drawn.vertices.to(dtype=c.dtype, device=c.device)
+                    reach = min(reach, float(((v - c) @ toward).min()) - (drawn.error or 0.0))
+            else:
+                at = element.residual(torch.cat((c.unsqueeze(0), corners)), None).detach()
+                if float(at.max() - at.min()) > 1e-9 * (1.0 + float(at.max())):
+                    raise ValueError(f"detector.huygens_distance: element {element.name!r} is an infinite surface not "
+                                     "parallel to the detector; give the distance of the Huygens plane")
+                reach = float(at[0])
+            if not reach > 0:
+                raise ValueError(f"detector.huygens_distance: element {element.name!r} reaches the detector's plane; "
+                                 "give the distance of the Huygens plane")
+            nearest.append(reach)
+        distance = min(nearest) * (1.0 - 1e-9)
+    plane = Plane(c + toward * distance, -toward, up=detector.up)
+    plane.distance = float(distance)
+    return plane
+
+
+def huygens_sampling(points, direction, area, normal, pixels, wavelength, unit, limit=math.pi):
+    """Warn (`core.wave.AliasingWarning`) where the Huygens plane is sampled too coarsely for
+    the pixels: between neighbouring samples (about sqrt(tube area / cos) apart) the phase
+    toward a pixel, relative to the rays' own, turns by k s |t_pixel - t_ray| (t: the unit
+    vectors' components along the plane); above pi the sum aliases."""
+    from . import wave
+
+    if points.shape[0] == 0:
+        return
+    with torch.no_grad():
+        k = 2.0 * math.pi / (wavelength * 1e-6 * UNITS_PER_MM[unit])
+        cos = kernels.dot3(direction, normal).abs().clamp(min=1e-12)
+        spacing = (area / cos).sqrt()
+        pick = torch.linspace(0, points.shape[0] - 1, min(points.shape[0], 20000), device=points.device).long()
+        p, d, s = points[pick], direction[pick], spacing[pick]
+        worst = 0.0
+        for q in pixels[[0, -1, pixels.shape[0] // 2]]:
+            u = kernels.normalize(q - p) - d
+            t = u - kernels.dot3(u, normal).unsqueeze(-1) * normal
+            worst = max(worst, float((k * s * t.norm(dim=-1)).max()))
+        if worst > limit:
+            warnings.warn(f"huygens: the rays on the Huygens plane are about {float(s.median()):.3g} apart, and the phase "
+                          f"toward the detector's pixels turns by up to {worst:.3g} rad between neighbours (more than "
+                          f"{limit:.3g}): the field aliases; trace more rays or a smaller detector", wave.AliasingWarning,
+                          stacklevel=3)
 
 
 def _put(tensor, rows, values, name, bounce):
@@ -423,7 +645,7 @@ def _index(material, wavelength):
     return torch.as_tensor(n, dtype=wavelength.dtype, device=wavelength.device).expand_as(wavelength)
 
 
-def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", escape_length=None, chunk=CHUNK, memory=None,
+def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_length=None, chunk=CHUNK, memory=None,
           progress=None, threads="auto"):
     """Follow the rays of `scene` (or the given `rays`) until they are absorbed, detected,
     leave the scene, or exceed `scene.max_bounces`.
@@ -447,17 +669,29 @@ def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", esc
     every 16 chunks (`_Threads`), and goes on with the faster: on a machine whose cores are
     busy with other work torch's threads wait on each other, one thread does not; an int:
     that many threads for this trace; None: torch's setting.
-    The thread setting is restored afterwards. Returns a `TraceResult` (image `[H, W]` or
-    None, paths or None, stats).
+    The thread setting is restored afterwards. `dtype`: the trace's (default float32;
+    float64 for a coherent scene, whose phases k x optical path need it).
+
+    A coherent scene (`scene.coherent`) traces the optical path of every ray and gives the
+    complex field on the detector (`TraceResult.fields`) and its intensity as the image,
+    by the detector's `field` method: "binning" (each ray's amplitude, its tube's
+    sqrt(power x area), with the phase exp(i k OPL) carried to the pixel's centre along
+    its direction, splatted bilinearly) or "huygens" (the rays stop on a plane parallel
+    to the detector, `huygens_plane`, and each is a secondary source of the
+    Rayleigh-Sommerfeld sum over the pixels, `core.wave.huygens`). Mirrors add a phase of
+    pi; Fresnel weights transmitted amplitudes by T (never a roulette).
+    Returns a `TraceResult` (image `[H, W]` or None, paths or None, stats).
     """
     clock = time.perf_counter()
+    if dtype is None:
+        dtype = torch.float64 if scene.coherent else torch.float32
     chunk = chunk_size(chunk, memory, dtype if rays is None else rays.dtype)
     if rays is None:
         if not scene.sources:
             raise ValueError("sources: the scene has no light source")
         m0 = scene.ray_count()
         wavelengths = None
-        if scene.dispersive or scene.absorption:  # (the rays carry their wavelength only then)
+        if scene.dispersive or scene.absorption or scene.coherent:  # (the rays carry their wavelength only then)
             wavelengths = torch.tensor(sorted({float(s.wavelength) for s in scene.sources}), dtype=dtype, device=device)
         if escape_length is None:
             escape_length = 2.0 * max(float(scene.extreme_origins(dtype, device).abs().max()), 1.0)
@@ -472,11 +706,11 @@ def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", esc
             escape_length = 2.0 * float(max(rays.origin.abs().max(), 1.0)) if m0 else 1.0
 
         def part(first, stop):
-            out = rays if (first, stop) == (0, m0) else Rays(*(None if v is None else v[first:stop] for v in
-                                                               (rays.origin, rays.direction, rays.wavelength, rays.power, rays.opl)))
+            names = ("origin", "direction", "wavelength", "power", "opl", "area", "spread")
+            out = rays if (first, stop) == (0, m0) else Rays(**{n: None if getattr(rays, n) is None else
+                                                                 getattr(rays, n)[first:stop] for n in names})
             if out.power is None:
-                out = Rays(out.origin, out.direction, out.wavelength,
-                           torch.full((len(out),), 1.0 / m0, dtype=dtype, device=device), out.opl)
+                out = dataclasses.replace(out, power=torch.full((len(out),), 1.0 / m0, dtype=dtype, device=device))
             return out
     scene = scene.to(dtype, device)
     keep = _kept_rays(keep_paths, m0, device)
@@ -520,13 +754,22 @@ def trace(scene, rays=None, keep_paths=0, dtype=torch.float32, device="cpu", esc
         "seconds": time.perf_counter() - clock,
     }
     stats["power_balance_error"] = abs(stats["emitted_power"] - sum(totals.values())) / max(stats["emitted_power"], 1e-30)
+    fields = None
+    if tracer.method is not None:
+        fields = tracer.fields()
+        tracer.image = torch.stack([f.real ** 2 + f.imag ** 2 for f in fields.values()])
+        stats["field"] = tracer.method
+        if tracer.method == "huygens":
+            stats["huygens_samples"] = sum(len(x[0]) for x in tracer.samples)
+            stats["huygens_distance"] = tracer.huygens_plane.distance
+        stats["seconds"] = time.perf_counter() - clock
     image, spectral = tracer.image, None
     if image is not None:
         if image.shape[0] > 1:
             spectral = {float(w): im for w, im in zip(tracer.wavelengths.tolist(), image)}
         image = image.sum(0)
         stats["image_power"] = float(image.sum().detach())
-    return TraceResult(image, paths, stats, spectral)
+    return TraceResult(image, paths, stats, spectral, fields)
 
 
 # Bytes of working memory per ray of a chunk (float32, float64), without gradients or kept

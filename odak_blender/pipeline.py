@@ -21,6 +21,7 @@ from importlib import resources
 
 import torch
 
+from core import coherent
 from core.elements import D_LINE, Lens, paraxial
 from core.scene import trace
 from core.scene_file import load_scene
@@ -101,6 +102,23 @@ def _spot_figure(found):
     parts = [f"{w} nm {s['rms_radius']:.4g}" if s["rms_radius"] is not None else f"{w} nm (nothing detected)"
              for w, s in found.items()]
     return "RMS radius " + ", ".join(parts) + " (scene units, about each spot's centroid)"
+
+
+def _wave_figure(stats, measured):
+    """The coherent trace's line: its field method and each measured figure beside the formula's."""
+    parts = [f"{stats['field']} field" + (f" from {stats['huygens_samples']:,} secondary sources "
+                                         f"{stats['huygens_distance']:.6g} before the detector"
+                                         if stats["field"] == "huygens" else "")]
+    names = {"fringe_spacing": "fringe spacing", "first_dark_ring": "first dark ring",
+             "encircled_energy_first_ring": "energy inside it"}
+    for key, label in names.items():
+        if key in measured:
+            value, expected = measured[key], measured.get(f"{key}_expected")
+            text = "not found" if value is None else f"{value:.6g}"
+            if expected is not None and value is not None:
+                text += f" (formula {expected:.6g}, {100 * (value / expected - 1):+.2f} %)"
+            parts.append(f"{label} {text}")
+    return "; ".join(parts)
 
 
 class Stage:
@@ -454,7 +472,7 @@ def _sigint_noted():
 
 
 def run(scene=None, out="out", samples=None, resolution=None, draw_rays=None, render=True, rays=None,
-        quiet=False, dtype=torch.float32, exit_on_interrupt=False, memory=MEMORY_BUDGET, threads="auto"):
+        quiet=False, dtype=None, exit_on_interrupt=False, memory=MEMORY_BUDGET, threads="auto"):
     """Trace (and render) a scene file or a built-in scene name; returns the summary dict.
 
     Writes into `out`: `detector.png` (if the scene has a detector), and when rendering
@@ -551,6 +569,11 @@ def _stages(outputs, scene, samples, resolution, draw_rays, render, rays, quiet,
             stage.figure = (f"{image.shape[1]}x{image.shape[0]} px, total {float(image.sum()):.6g} W, peak {peak:.3g} W/px; "
                             + (f"coloured by wavelength ({', '.join(f'{w:g}' for w in shown['wavelengths_nm'])} nm)"
                                if shown["mode"] == "color" else "grey (intensity)") + f", full scale {scale:.3g} W/px")
+    if scene_obj.coherent and result.image is not None:
+        with Stage("wave", log, quiet) as stage:
+            measured = coherent.figures(scene_obj, result)
+            result.stats.update(measured)
+            stage.figure = _wave_figure(result.stats, measured)
     found = {}
     if result.image is not None and lenses:
         with Stage("spots", log, quiet) as stage:

@@ -56,9 +56,14 @@ class Plane(Surface):
 
     def tessellate(self, detail=None):
         """The aperture's shape (a stop: a ring or frame around its opening, out to
-        `detail` or twice the opening); an infinite plane: a square of side `detail` (10)."""
+        `detail` or twice the opening; an aperture with its own `plate`, such as
+        `Openings`, as it draws itself); an infinite plane: a square of side `detail` (10)."""
         point, right, up, normal = (v.detach().double().cpu() for v in (self.point, self.right, self.up, self.normal))
         ap = self.aperture
+        plate = None if ap is None else ap.plate(detail)
+        if plate is not None:  # an aperture that draws itself (several openings: a plate with holes)
+            xy, faces = plate
+            return Tessellation(point + xy[:, :1] * right + xy[:, 1:2] * up, faces, None)
         if isinstance(ap, Circular):
             outer = float(detail) if ap.outside and detail else (2 * ap.r if ap.outside else ap.r)
             rings = [(ap.r, outer)] if ap.outside else [(ap.inner, ap.r)]
