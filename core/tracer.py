@@ -756,7 +756,14 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
     stats["power_balance_error"] = abs(stats["emitted_power"] - sum(totals.values())) / max(stats["emitted_power"], 1e-30)
     fields = None
     if tracer.method is not None:
-        fields = tracer.fields()
+        # the field (a Huygens sum: S x P terms, often the longest part of the trace) under
+        # the same thread policy as the chunks, probed afresh
+        sums = _Threads(threads, _Threads.PARALLEL, dtype)
+        try:
+            sums.before(0)
+            fields = tracer.fields()
+        finally:
+            sums.close()
         tracer.image = torch.stack([f.real ** 2 + f.imag ** 2 for f in fields.values()])
         stats["field"] = tracer.method
         if tracer.method == "huygens":

@@ -27,10 +27,10 @@ Conventions
 - A bad argument raises a ValueError that names it, says what was expected and what came.
 """
 import math
+import numbers
 import warnings
 
 import torch
-from torch.utils.checkpoint import checkpoint
 
 from ._checks import shape_error, shape_of
 from .tracer import UNITS_PER_MM
@@ -59,7 +59,7 @@ def _number(value, name, positive=False):
     """A finite real Python float from a number or a one-element tensor."""
     if isinstance(value, torch.Tensor) and value.numel() == 1 and not value.is_complex():
         value = value.detach().item()
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) \
             or (positive and value <= 0):
         what = "a positive finite number" if positive else "a finite number"
         got = shape_of(value) if isinstance(value, torch.Tensor) else repr(value)
@@ -202,15 +202,17 @@ def angular_spectrum(field, pitch, distance, wavelength, unit="mm", pad=True, ba
       Shimobaba 2009, eq. 13, on the FFT grid actually used), beyond which its phase is
       sampled too coarsely and would alias (the impulse response would wrap around the
       window). `sampling_check` gives the figures.
-    - `check=True` (one host synchronisation): an `AliasingWarning` when the band limit
+    - `check=True` (two host synchronisations): an `AliasingWarning` when the band limit
       removes (or, with `band_limit=False`, when the aliased part of H carries) more than
       1e-3 of the input's energy (the worst field of a batch), naming the distance, the
       pitch and the limit. Always (check or not): a ValueError when, with the band limit,
       nothing but the zero frequency survives along an axis (the result would be a constant).
 
-    The constant phase k z is reduced modulo 2 pi in float64 and the rest computed as
-    k z (sqrt(1 - lambda^2 f^2) - 1) in a cancellation-free form, so float32 fields keep
-    their phase at long distances. Returns a complex tensor of the field's shape.
+    The transfer function is formed in float64, its phase k z sqrt(1 - lambda^2 f^2) as
+    k z mod 2 pi plus k z (sqrt(1 - lambda^2 f^2) - 1) in a cancellation-free form, reduced
+    modulo 2 pi, and only then cast to the field's precision, so float32 fields keep their
+    phase at long distances. Distance 0 given as a number returns the field unchanged.
+    Returns a complex tensor of the field's shape (complex64 for float32 or complex64 input).
     """
     if not isinstance(field, torch.Tensor):
         field = _tensor(field, "field", "a [..., H, W] tensor", complex_ok=True)
@@ -228,7 +230,6 @@ def angular_spectrum(field, pitch, distance, wavelength, unit="mm", pad=True, ba
     u = field if field.is_complex() else field.to(_complex_dtype(field.dtype))
     if z_value == 0.0 and not isinstance(z, torch.Tensor):
         return u.clone()
-    real = u.real.dtype
     h, w = u.shape[-2:]
     ny, nx = _grid((h, w), bool(pad))
     v_lim, u_lim = _band_limit(ny, dy, z_value, lam), _band_limit(nx, dx, z_value, lam)
@@ -240,21 +241,23 @@ def angular_spectrum(field, pitch, distance, wavelength, unit="mm", pad=True, ba
             f"expected a shorter distance or a larger grid")
     if pad:
         u = torch.nn.functional.pad(u, (0, nx - w, 0, ny - h))
-    fy = torch.fft.fftfreq(ny, dy, dtype=real, device=u.device)[:, None]
-    fx = torch.fft.fftfreq(nx, dx, dtype=real, device=u.device)[None, :]
+    # the transfer function in float64, its phase reduced modulo 2 pi, then cast to the field's precision
+    fy = torch.fft.fftfreq(ny, dy, dtype=torch.float64, device=u.device)[:, None]
+    fx = torch.fft.fftfreq(nx, dx, dtype=torch.float64, device=u.device)[None, :]
     s = (lam * lam) * (fx * fx + fy * fy)  # (lambda f)^2
     propagating = s < 1.0
     limited = (fy.abs() < v_lim) & (fx.abs() < u_lim)
     keep = propagating & limited if band_limit else propagating
-    # sqrt(1 - s) - 1 = -s / (sqrt(1 - s) + 1), with no cancellation for small s
+    # k z sqrt(1 - s) = k z + k z (sqrt(1 - s) - 1), and sqrt(1 - s) - 1 = -s / (sqrt(1 - s) + 1)
     excess = -s / (torch.sqrt(torch.clamp(1.0 - s, min=0.0)) + 1.0)
     k = TWO_PI / lam
     if isinstance(z, torch.Tensor):
-        z = z.to(device=u.device)
-        phase = (k * z.to(real)) * excess + torch.remainder(k * z.double(), TWO_PI).to(real)
+        kz = k * z.to(device=u.device, dtype=torch.float64)
+        phase = torch.remainder(kz * excess + torch.remainder(kz, TWO_PI), TWO_PI)
     else:
-        phase = (k * z) * excess + math.fmod(k * z, TWO_PI)
-    transfer = torch.where(keep, torch.polar(torch.ones_like(excess), phase), torch.zeros((), dtype=u.dtype, device=u.device))
+        phase = torch.remainder((k * z) * excess + math.fmod(k * z, TWO_PI), TWO_PI)
+    transfer = torch.where(keep, torch.polar(torch.ones_like(phase), phase), torch.zeros((), dtype=torch.complex128,
+                                                                                       device=u.device)).to(u.dtype)
     spectrum = torch.fft.fft2(u)
     if check:
         _warn_aliasing(spectrum, propagating & ~limited, band_limit, z_value, (dy, dx), (v_lim, u_lim),
@@ -286,14 +289,20 @@ def _warn_aliasing(spectrum, outside, band_limit, z, pitch, limits, z_max, unit)
 
 # ------------------------------------------------------------------ Rayleigh-Sommerfeld summation
 
-# Bytes per source-pixel term at the peak of a block, rounded up from what a block of
-# 2000 x 2000 terms in float64 adds to the peak resident memory on the CPU: 80 in the
-# forward pass (the [b, s, 3] differences, then r, cos theta, the phase and the kernel,
-# each dropped after use), 224 in the backward pass of a checkpointed block (recomputed
-# with its graph, plus the gradients). `memory` is divided by the second where autograd
-# is on, so it bounds the backward pass too.
-BYTES_PER_TERM = 96
-BYTES_PER_TERM_GRAD = 256
+# Bytes per source-pixel term at the peak of a block, measured as what blocks of 128^2 to
+# 1431^2 terms in float64 add to the peak resident memory of a CPU process: 50 to 65 in
+# the forward pass (the three [b, s] differences, then r, cos theta, the phase and the
+# kernel, each dropped after use) and 170 in the backward pass (a block's graph rebuilt,
+# plus its gradients), with malloc returning freed memory at once
+# (MALLOC_MMAP_THRESHOLD_=4096); with glibc's default malloc, which keeps freed blocks in
+# its heap, up to 160 and 490. The figures below cover the latter, so `memory` bounds the
+# resident peak of either pass.
+BYTES_PER_TERM = 192
+BYTES_PER_TERM_GRAD = 512
+# The most terms in one block, whatever the memory allows: the sum is bound by memory
+# traffic, and blocks of ~1e5 terms (a few MB of float64 arrays) stay in the L2 caches;
+# measured on the 2-core machine, 1e5-term blocks ran 2-3x faster than 1.4e6-term ones.
+BLOCK_TERMS = 131072
 
 
 def huygens_blocks(sources, pixels, chunk=None, memory=256 * 2 ** 20, grad=False):
@@ -309,36 +318,54 @@ def huygens_blocks(sources, pixels, chunk=None, memory=256 * 2 ** 20, grad=False
             raise ValueError(f"chunk: expected a positive integer (source-pixel terms per block), got {chunk!r}")
         terms = chunk
     else:
-        if isinstance(memory, bool) or not isinstance(memory, (int, float)) or not memory >= per_term:
+        if isinstance(memory, bool) or not isinstance(memory, numbers.Real) or not memory >= per_term:
             raise ValueError(f"memory: expected a number of bytes >= {per_term} (one term), got {memory!r}")
         terms = int(memory // per_term)
-    per_pixels = min(pixels, terms)
-    per_sources = max(1, min(sources, terms // per_pixels))
+    terms = min(terms, BLOCK_TERMS)  # a block's [b, s] arrays stay in the cores' caches
+    if sources * pixels <= terms:
+        return sources, pixels
+    # square-ish blocks, so that the per-block arrays of one pixel block ([b] results,
+    # [b, 3] gradients) stay small beside the block's terms
+    per_sources = min(sources, max(math.isqrt(terms), terms // pixels, 1))
+    per_pixels = max(1, min(pixels, terms // per_sources))
     return per_sources, per_pixels
 
 
-def _rs_block(q, a, n, opl, p, k):
+def _rs_block(q, a, n, opl, p, k, origin):
     """The sum over one block of sources (q [s, 3], a [s], n [s or 1, 3], opl [s] float64)
-    at one block of pixels (p [b, 3]): [b] complex. Temporaries are dropped as soon as they
-    are used, so a block holds about BYTES_PER_TERM bytes per term at its peak."""
+    at one block of pixels (p [b, 3]): [b] complex.
+
+    r comes from r^2 = |p'|^2 + |q'|^2 - 2 p'.q' (one matrix product instead of three
+    differences, squares and sums over [b, s]), with p' and q' taken from the block's mean
+    source point, so |p'| ~ r and the rounding of r^2 (about eps |p'|^2) costs r only
+    eps |p'|^2 / (2 r): 1e-13 mm at a metre, 1e-9 rad of phase at 633 nm (the bench's
+    Huygens row measures the sum against a longdouble one). `origin` [3] float64: the
+    sources' mean point, the same for every block (so the terms do not depend on the
+    blocks)."""
     real = a.real.dtype
-    d = p.double()[:, None, :] - q.double()[None, :, :]  # float64: r must hold its digits for the phase
-    r = torch.linalg.vector_norm(d, dim=-1)
-    cos = ((d * n.double()[None, :, :]).sum(-1) / r).to(real)
-    del d
+    q, p, n = q.double(), p.double(), n.double()  # float64: r must hold its digits for the phase
+    q, p = q - origin, p - origin
+    r2 = torch.addmm((q * q).sum(1)[None, :] + (p * p).sum(1)[:, None], p, q.T, alpha=-2.0)
+    r = torch.sqrt(r2.clamp(min=torch.finfo(torch.float64).tiny))
+    del r2
+    if n.shape[0] == 1:  # n . (p - q) = cos(theta) r
+        along = (p @ n[0])[:, None] - (q @ n[0])[None, :]
+    else:
+        along = p @ n.T - (q * n).sum(1)[None, :]
     # k (opl + r) reduced modulo 2 pi in float64 before it meets a sine (see `huygens`)
     phase = torch.remainder(k * (r + opl), TWO_PI).to(real)
-    r = r.to(real)
-    near = cos / (TWO_PI * r)
-    del cos
-    far = near * k
-    near = near / r  # (1 / r - i k) cos / (2 pi r) = near - i far
+    inverse = (1.0 / r).to(real)
     del r
+    near = along.to(real) * inverse * inverse / TWO_PI  # cos / (2 pi r)
+    del along
+    far = near * k
+    near = near * inverse  # (1 / r - i k) cos / (2 pi r) = near - i far
+    del inverse
     cs, sn = torch.cos(phase), torch.sin(phase)
     del phase
-    kernel = torch.complex(near * cs + far * sn, near * sn - far * cs)  # exp(i phase) (near - i far)
+    re, im = near * cs + far * sn, near * sn - far * cs  # exp(i phase) (near - i far)
     del near, far, cs, sn
-    return kernel @ a
+    return torch.complex(re @ a.real - im @ a.imag, re @ a.imag + im @ a.real)
 
 
 def huygens(points, amplitude, pixels, wavelength, normal, opl=None, unit="mm", chunk=None, memory=256 * 2 ** 20):
@@ -360,9 +387,13 @@ def huygens(points, amplitude, pixels, wavelength, normal, opl=None, unit="mm", 
       `pixels` `[P, 3]` real. Returns complex `[P]` (complex128 for float64 `amplitude`).
     - Memory: the S x P terms are summed in blocks (`huygens_blocks`: at most `chunk` terms,
       else `memory` bytes' worth, BYTES_PER_TERM each, BYTES_PER_TERM_GRAD with autograd);
-      with autograd each block is checkpointed (its graph is rebuilt in the backward pass
-      and freed block by block), so the backward pass stays within `memory` too. Beyond
-      the blocks: the inputs, the [P] result and, with autograd, their gradients.
+      with autograd the forward pass keeps no graph and the backward pass rebuilds each
+      block's in turn (checkpointing by block), so it stays within `memory` too. Beyond
+      the blocks: the inputs, the [P] result and, with autograd, the inputs' gradients.
+      Nothing but a block's own temporaries is allocated in the loop: that keeps glibc's
+      heap from growing block by block (with torch.utils.checkpoint per block, whose small
+      per-block graphs stay alive, resident memory grew by about a block's memory per block,
+      to 100 x `memory`, in a test). Double backward is not supported.
     - Phase precision: r and k (opl + r) are formed in float64 and reduced modulo 2 pi
       before the exponential, whatever the working dtype. At 1e6 wavelengths of path the
       phase is 6.3e6 rad, where float32's spacing is 0.5 rad (and r itself, near 1e6
@@ -400,18 +431,60 @@ def huygens(points, amplitude, pixels, wavelength, normal, opl=None, unit="mm", 
     a = amplitude.to(_complex_dtype(real))
     grad = torch.is_grad_enabled() and any(t.requires_grad for t in (points, a, pixels, normal, opl))
     per_sources, per_pixels = huygens_blocks(s, pixels.shape[0], chunk, memory, grad)
-    out = []
-    for p0 in range(0, pixels.shape[0], per_pixels):
-        p = pixels[p0:p0 + per_pixels]
-        total = None
+    origin = points.detach().double().mean(0)
+    if grad:
+        return _Huygens.apply(points, a, normal, opl, pixels, (k, origin), per_sources, per_pixels)
+    return _sum_blocks(points, a, normal, opl, pixels, (k, origin), per_sources, per_pixels)
+
+
+def _blocks(s, n_pixels, per_sources, per_pixels, shared_normal):
+    """The (source slice, normal slice, pixel slice) of every block."""
+    for p0 in range(0, n_pixels, per_pixels):
         for q0 in range(0, s, per_sources):
-            q1 = q0 + per_sources
-            n = normal if normal.shape[0] == 1 else normal[q0:q1]
-            args = (points[q0:q1], a[q0:q1], n, opl[q0:q1], p, k)
-            part = checkpoint(_rs_block, *args, use_reentrant=True) if grad else _rs_block(*args)
-            total = part if total is None else total.add_(part)
-        out.append(total)
-    return torch.cat(out)
+            sources = slice(q0, q0 + per_sources)
+            yield sources, slice(0, 1) if shared_normal else sources, slice(p0, p0 + per_pixels)
+
+
+def _sum_blocks(points, a, normal, opl, pixels, k, per_sources, per_pixels):
+    """The field at every pixel, block by block, into one preallocated result (no tensor
+    outlives its block: allocating nothing long-lived between blocks keeps the C heap from
+    fragmenting, which with per-block leftovers grows resident memory block by block)."""
+    out = torch.zeros(pixels.shape[0], dtype=a.dtype, device=a.device)
+    for q, n, p in _blocks(points.shape[0], pixels.shape[0], per_sources, per_pixels, normal.shape[0] == 1):
+        out[p] += _rs_block(points[q], a[q], normal[n], opl[q], pixels[p], *k)
+    return out
+
+
+class _Huygens(torch.autograd.Function):
+    """`_sum_blocks` with a backward pass that rebuilds each block's graph in turn (as
+    torch.utils.checkpoint would per block, but with one graph node for the whole sum and
+    the gradients accumulated into preallocated tensors, so neither pass leaves anything
+    behind per block). First derivatives only."""
+
+    @staticmethod
+    def forward(ctx, points, a, normal, opl, pixels, k, per_sources, per_pixels):
+        ctx.save_for_backward(points, a, normal, opl, pixels)
+        ctx.settings = (k, per_sources, per_pixels)
+        return _sum_blocks(points, a, normal, opl, pixels, k, per_sources, per_pixels)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        inputs = ctx.saved_tensors
+        k, per_sources, per_pixels = ctx.settings
+        need = ctx.needs_input_grad[:5]
+        grads = [torch.zeros_like(t) if wanted else None for t, wanted in zip(inputs, need)]
+        points, normal, pixels = inputs[0], inputs[2], inputs[4]
+        for q, n, p in _blocks(points.shape[0], pixels.shape[0], per_sources, per_pixels, normal.shape[0] == 1):
+            with torch.enable_grad():
+                parts = [t[r].detach().requires_grad_(wanted) for t, r, wanted in zip(inputs, (q, q, n, q, p), need)]
+                field = _rs_block(*parts, *k)
+                wanted = [t for t, w in zip(parts, need) if w]
+                found = iter(torch.autograd.grad(field, wanted, grad[p]))
+            for i, r in enumerate((q, q, n, q, p)):
+                if need[i]:
+                    grads[i][r] += next(found)
+        return (*grads, None, None, None)
 
 
 # ------------------------------------------------------------------ measurements on intensity images
@@ -534,7 +607,7 @@ def fringe_spacing(profile, pitch):
     pulling the peak. Found by a zero-padded FFT, then refined by evaluating the windowed
     discrete-time Fourier transform on ever finer grids about the peak, and a parabola.
     Needs 3 or more fringes in the profile; on a clean cos^2 pattern of 10 fringes the error
-    is about 1e-6 of the period."""
+    is below 1e-5 of the period."""
     profile = _tensor(profile, "profile", "a [n] tensor")
     if profile.ndim != 1 or profile.shape[0] < 8:
         raise shape_error("profile", "[n] real numbers", profile, note="n >= 8")

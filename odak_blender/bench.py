@@ -309,7 +309,7 @@ def surface_table(rows):
                    "error measure"], rows, keys, [str, str, str, str, str, lambda x: f"{x:,}", _ms, lambda x: f"{x:.1f}", _e, str])
 
 
-def report(quick=False, mesh=True, sag=True, surfaces=True):
+def report(quick=False, mesh=True, sag=True, surfaces=True, waves=True):
     """Run every section and return the Markdown text."""
     torch.manual_seed(0)
     parts = [f"## Error against run time ({'quick' if quick else 'full'} run, torch {torch.__version__}, "
@@ -350,5 +350,12 @@ def report(quick=False, mesh=True, sag=True, surfaces=True):
         parts.append("\n### Implicit, parametric and height-field surfaces: `intersect` (rays within 30 deg of each "
                      "surface's axis; iterations: search steps + Newton steps)\n")
         parts.append(surface_table(bench_surfaces.rows(quick=quick)))
+    if waves:
+        from . import bench_wave
+
+        parts.append("\n### Rays with phase: the Huygens sum, the angular-spectrum propagator, phase after long paths\n")
+        parts.append(_table(["method", "dtype", "size", "time", "rate", "worst error", "error measure"], bench_wave.rows(quick=quick),
+                            ["method", "dtype", "size", "time_s", "rate", "worst_error", "note"],
+                            [str, str, str, _ms, lambda x: "-" if x != x else f"{x:.3g} /s", _e, str]))
     parts.append("\nErrors are against an independent extended-precision (np.longdouble) reference on the same inputs.")
     return "\n".join(parts) + "\n"

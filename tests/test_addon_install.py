@@ -118,7 +118,7 @@ def test_install_in_a_clean_blender_uses_the_zips_own_packages(built_zip, tmp_pa
     assert out["installed"] == out["traced"] == out["again"] == ["FINISHED"]
     assert pathlib.Path(out["extensions"]).is_relative_to(tmp_path)
     assert out["module_file"] == str(folder / "__init__.py") and out["core_file"] == str(folder / "core" / "scene.py")
-    assert out["top_level"] == [] and out["scenes"] == ["achromat", "default", "freeform"] and all(out["gone"])
+    assert out["top_level"] == [] and out["scenes"] == ["achromat", "airy", "default", "double-slit", "freeform"] and all(out["gone"])
     # a point source 2 m under a 2 m detector 1 m above an absorber of 1 m: a quarter of the sphere's
     # directions reach the detector (the solid angle of a 2 x 2 square seen from 1 m: 2/3 pi sr, 1/6 of 4 pi)
     assert out["first"]["detected"] == out["detected_again"]

@@ -65,7 +65,7 @@ def test_trace_needs_no_blender_and_scenes_lists_the_builtin(tmp_path):
     assert summary["lenses"] == {} and summary["spots"] == {} and "lenses" not in done.stdout
     listing = cli("scenes")
     assert listing.returncode == 0 and listing.stdout.startswith("default")
-    assert [line.split()[0] for line in listing.stdout.splitlines()] == ["default", "achromat", "freeform"]
+    assert [line.split()[0] for line in listing.stdout.splitlines()] == ["default", "achromat", "airy", "double-slit", "freeform"]
     helped = cli("render", "--help")
     for option in ("--out", "--samples", "--resolution", "--draw-rays", "--rays"):
         assert option in helped.stdout

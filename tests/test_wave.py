@@ -14,6 +14,9 @@
 """
 import contextlib
 import math
+import os
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -45,6 +48,7 @@ except ImportError:  # the series J_n(x) = sum_m (-1)^m / (m! (m + n)!) (x / 2)^
     def j1(x):
         return _bessel(1, x)
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 AIRY_ZERO = 3.8317059702075125  # the first zero of J1 (Abramowitz and Stegun, table 9.5)
 
 
@@ -102,6 +106,10 @@ def test_gaussian_beam(device):
     bright = amplitude > 1e-2 * amplitude.max()
     error = torch.angle(u * torch.exp(-1j * phase))[bright]
     assert error.abs().max().item() < 2e-5
+    # float32: the transfer function's phase (k z = 7.9e5 rad) is formed in float64 first
+    single = wave.angular_spectrum(torch.exp(-r2 / w0 ** 2).float(), pitch, z_r, LAM_NM)
+    assert single.dtype == torch.complex64
+    assert (single.to(C128) - u).abs().max().item() < 1e-5
 
 
 def test_parseval_and_inverse():
@@ -330,15 +338,15 @@ def test_gradients():
     amplitudes, optical paths, pixels and normals, over several checkpointed blocks; and of
     angular_spectrum with respect to the field and the distance."""
     gen = torch.Generator().manual_seed(1)
-    points = (torch.rand(4, 3, dtype=F64, generator=gen) * 2e-3).requires_grad_()
-    amplitude = torch.randn(4, dtype=C128, generator=gen).requires_grad_()
-    path = (torch.rand(4, dtype=F64, generator=gen) * 1e-3).requires_grad_()
-    pixels = (torch.rand(3, 3, dtype=F64, generator=gen) * 2e-3 + torch.tensor([0, 0, 5e-3], dtype=F64)).requires_grad_()
+    points = (torch.rand(3, 3, dtype=F64, generator=gen) * 2e-3).requires_grad_()
+    amplitude = torch.randn(3, dtype=C128, generator=gen).requires_grad_()
+    path = (torch.rand(3, dtype=F64, generator=gen) * 1e-3).requires_grad_()
+    pixels = (torch.rand(2, 3, dtype=F64, generator=gen) * 2e-3 + torch.tensor([0, 0, 5e-3], dtype=F64)).requires_grad_()
     normal = torch.tensor([0.1, -0.2, 1.0], dtype=F64)
     normal = (normal / normal.norm()).requires_grad_()
 
     def rs(p, a, o, q, nrm):
-        return wave.huygens(p, a, q, LAM_NM, nrm, opl=o, chunk=5)
+        return wave.huygens(p, a, q, LAM_NM, nrm, opl=o, chunk=2)  # three blocks
 
     assert torch.autograd.gradcheck(rs, (points, amplitude, path, pixels, normal), eps=1e-9, atol=1e-6, rtol=1e-5)
     field = torch.randn(2, 6, 5, dtype=C128, generator=gen).requires_grad_()
@@ -371,19 +379,54 @@ def test_blocks_agree_and_bound_memory():
     for g in grads[1:]:
         assert (g - grads[0]).abs().max().item() < 1e-12 * grads[0].abs().max().item()
     for memory in (2 ** 12, 2 ** 20, 256 * 2 ** 20):
-        s, p = wave.huygens_blocks(10 ** 5, 10 ** 6, memory=memory)
-        assert s * p * wave.BYTES_PER_TERM <= memory and s * p > (memory // wave.BYTES_PER_TERM) // 2
+        for grad, per_term in ((False, wave.BYTES_PER_TERM), (True, wave.BYTES_PER_TERM_GRAD)):
+            s, p = wave.huygens_blocks(10 ** 5, 10 ** 6, memory=memory, grad=grad)
+            # within the budget, and using most of it up to the cache-sized block's cap
+            terms = min(memory // per_term, wave.BLOCK_TERMS)
+            assert s * p * per_term <= memory and terms // 2 < s * p <= terms
     assert wave.huygens_blocks(3, 4) == (3, 4)
+
+
+MEASURE = """
+import resource, sys, torch
+from core import wave
+torch.set_num_threads(1)
+gen = torch.Generator().manual_seed(0)
+memory = 32 * 2 ** 20
+q = (torch.rand(2000, 3, dtype=torch.float64, generator=gen) * 0.01).requires_grad_()
+a = torch.ones(2000, dtype=torch.complex128)
+p = torch.rand(10000, 3, dtype=torch.float64, generator=gen) + torch.tensor([0, 0, 1.0], dtype=torch.float64)
+wave.huygens(q[:10], a[:10], p[:10], 500.0, [0, 0, 1.0]).abs().sum().backward()  # warm up torch
+def peak():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+start = max(peak(), int(open('/proc/self/statm').read().split()[1]) * 4096)
+with torch.no_grad():
+    wave.huygens(q, a, p, 500.0, [0, 0, 1.0], memory=memory)
+forward = peak() - start
+wave.huygens(q, a, p, 500.0, [0, 0, 1.0], memory=memory).abs().sum().backward()
+print(forward / memory, (peak() - start) / memory)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc and ru_maxrss in bytes / 1024")
+def test_block_memory_on_the_cpu():
+    """2000 sources x 10000 pixels (2e7 terms: 1.3 GB at once) with memory = 32 MB, in a fresh
+    process: the peak resident memory the sum adds stays within 1.1 x memory without
+    autograd, and with its backward pass."""
+    result = subprocess.run([sys.executable, "-c", MEASURE], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    forward, backward = map(float, result.stdout.split())
+    assert forward < 1.1 and backward < 1.1, (forward, backward)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_block_memory_on_cuda():
-    """The peak CUDA memory of a forward pass stays within `memory` (plus inputs and output)."""
+    """The peak CUDA memory of a forward pass stays within `memory` (plus 2 MB for the output)."""
     dev = torch.device("cuda")
     points = torch.rand(4000, 3, dtype=F64, device=dev) * 0.01
     amplitude = torch.ones(4000, dtype=C128, device=dev)
     pixels = torch.rand(20000, 3, dtype=F64, device=dev) + torch.tensor([0, 0, 1.0], dtype=F64, device=dev)
-    memory = 16 * 2 ** 20
+    memory = 64 * 2 ** 20
     torch.cuda.synchronize()
     torch.cuda.reset_peak_memory_stats()
     base = torch.cuda.memory_allocated()

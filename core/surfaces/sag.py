@@ -241,7 +241,7 @@ class Sag(Surface):
         if not self.aspheric_terms:  # the conic's gradient (c x, c y, c (1 + k) z - 1), of length sqrt(1 - k c^2 r^2)
             c, k = self.curvature, self.conic
             n = (c * x, c * y, c * (1.0 + k) * z - 1.0)
-            if float(k.detach()) == 0:
+            if float(k.detach()) == 0 and not k.requires_grad:  # (the length's derivative in k is not 0 at k = 0)
                 return n
             r2 = torch.addcmul(x * x, y, y)
             # (clamped: off the surface, for the misses, the root stays finite)
