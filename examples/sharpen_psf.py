@@ -4,8 +4,9 @@
 
 The lens: N-BK7, flat face toward a collimated beam of 587.56 nm light 5 mm wide, convex
 face behind it of radius R = -(n - 1) 50 mm (f = 50 mm, f/10), 3 mm thick. Spherical, the
-convex face leaves about 0.57 waves of spherical aberration (W040) at the paraxial focus,
-where the detector sits, and a Strehl ratio of about 0.4 there.
+convex face leaves about 0.57 waves of third-order spherical aberration (W040 = n^2 a^4 /
+(8 (n - 1)^2 f^3), a the beam's radius) at the paraxial focus, where the detector sits, and
+a Strehl ratio of 0.29 there.
 
 The PSF comes from the coherent trace (`Scene(coherent=True)`, the detector's field
 "huygens"): the rays stop on a plane just past the lens, each a Rayleigh-Sommerfeld
@@ -14,7 +15,9 @@ centre pixel of a 3 x 3 detector on the axis) over the peak of an aberration-fre
 the same pupil and power: the same rays through an `IdealLens` placed where the singlet's
 Huygens plane is, whose focal length is that plane's distance from the detector. Adam
 climbs the Strehl ratio by its gradient with respect to the conic constant K of the convex
-face, through the trace (float64), with a cosine-decayed step.
+face, through the trace (float64), with a cosine-decayed step. It prints per step K, the
+Strehl ratio and dS/dK, and at the end the Strehl ratio before and after, the K found and
+the closed form's.
 
 The closed form it is compared with: with the flat face toward the beam the plane wave
 reaches the convex face unchanged, inside glass of index n; the face sends every ray to
@@ -23,8 +26,11 @@ the glass to F are equal, n z + sqrt(h^2 + (F - z)^2) = F for the point (h, z) o
 (vertex at z = 0), i.e. h^2 + 2 F (n - 1) z - (n^2 - 1) z^2 = 0. A conic of radius R and
 conic constant K is h^2 - 2 R z + (1 + K) z^2 = 0, so R = -(n - 1) F and K = -n^2: the
 hyperboloid of eccentricity n, free of spherical aberration of every order at any
-aperture and thickness (Descartes' aplanatic refracting conics; e.g. E. Hecht, Optics,
-section 5.2.1, "Aspherical Surfaces"). Its focus is the paraxial one, where the detector is.
+aperture and thickness (Descartes' stigmatic refracting conics, the Cartesian ovals for an
+object at infinity; e.g. E. Hecht, Optics, 4th ed., sec. 5.2.1, "Aspherical Surfaces").
+Its focus is the paraxial one, where the detector is. (With the convex face toward the
+beam the answer is not -n^2: there K = -1/n^2 focuses the plane wave inside the glass, and
+the flat face behind it adds spherical aberration of its own in the converging beam.)
 """
 import argparse
 import math
@@ -112,9 +118,9 @@ def _optimize(steps, lr, spacing, conic, verbose, betas):
     ideal = IdealLens("ideal", [0.0, 0.0, z_detector - distance], [0.0, 0.0, 1.0], distance)
     reference, _ = peak(Scene([], [ideal], detector(z_detector), coherent=True), rays)
     reference = float(reference)
-    say(f"N-BK7 n = {n:.6f} at {WAVELENGTH} nm; f = {float(first['efl']):.3f} mm, beam f/{float(first['efl']) / (2 * BEAM_RADIUS):.2f}; "
-        f"{len(rays)} rays; detector at the paraxial focus, {float(first['bfl']):.4f} mm behind the lens; "
-        f"Huygens plane {distance:.4f} mm before it")
+    efl = float(first["efl"])
+    say(f"N-BK7 n = {n:.6f} at {WAVELENGTH} nm; f = {efl:.3f} mm, beam f/{efl / (2 * BEAM_RADIUS):.2f}; {len(rays)} rays; "
+        f"detector at the paraxial focus, {float(first['bfl']):.4f} mm behind the lens; Huygens plane {distance:.4f} mm before it")
     K = torch.tensor(float(conic), dtype=F64, requires_grad=True)
     optimizer = torch.optim.Adam([K], lr=lr, betas=betas)
     history = []

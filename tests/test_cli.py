@@ -191,3 +191,35 @@ def test_achromat_prints_its_first_order_properties_and_renders(tmp_path):
         ("rays", "CURVES"), ("camera", "CAMERA"), ("sun", "LIGHT"), ("area", "LIGHT")])
     materials = {name: m for name, _, m in objects}
     assert materials["achromat 1"] == ["achromat 1 material"] and materials["achromat 2"] == ["achromat 2 material"]
+
+
+@pytest.mark.parametrize("scene, rays, figures", [
+    ("double-slit", "102400", [("fringe_spacing", 0.005)]),
+    ("airy", "10000", [("first_dark_ring", 0.01), ("encircled_energy_first_ring", 0.006)]),
+])
+def test_trace_of_the_wave_scenes_reports_the_measured_figure_beside_the_formula(tmp_path, scene, rays, figures):
+    """`trace double-slit` and `trace airy` print, and write under stats, the measured
+    fringe spacing / first dark ring / encircled energy beside the formula's; the formulas
+    are computed here from the scene file's own numbers (lambda L / d, 1.22 lambda f / D,
+    Rayleigh's 0.838)."""
+    import tomllib
+
+    out = tmp_path / scene
+    done = cli("trace", scene, "--out", str(out), "--rays", rays)
+    assert done.returncode == 0, done.stderr
+    stats = json.loads((out / "summary.json").read_text())["stats"]
+    assert stats["field"] == "huygens" and stats["huygens_samples"] > 0
+    with open(os.path.join(ROOT, "odak_blender", "scenes", f"{scene}.toml"), "rb") as stream:
+        data = tomllib.load(stream)
+    lam = data["source"][0]["wavelength"] * 1e-6
+    if scene == "double-slit":
+        a, b = (o["center"][0] for o in data["element"][0]["openings"])
+        expected = {"fringe_spacing": lam * (data["detector"]["center"][2] - data["element"][0]["center"][2]) / abs(a - b)}
+        assert "fringe spacing" in done.stdout
+    else:
+        f, D = data["element"][1]["focal_length"], data["element"][0]["diameter"]
+        expected = {"first_dark_ring": 3.8317059702 / math.pi * lam * f / D, "encircled_energy_first_ring": 0.8378}
+        assert "first dark ring" in done.stdout
+    for key, tolerance in figures:
+        assert abs(stats[f"{key}_expected"] - expected[key]) < 1e-4 * expected[key], key
+        assert abs(stats[key] / expected[key] - 1) < tolerance, (key, stats[key], expected[key])

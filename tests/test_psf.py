@@ -58,7 +58,7 @@ def one_thread():
     own choice of threads, `threads="auto"`, covers neither traces under 65,536 rays nor
     the Huygens sum, which runs after it). Restored afterwards."""
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(int(os.environ.get('PSF_THREADS', '1')))
     yield
     torch.set_num_threads(threads)
 
