@@ -30,7 +30,11 @@ aperture and thickness (Descartes' stigmatic refracting conics, the Cartesian ov
 object at infinity; e.g. E. Hecht, Optics, 4th ed., sec. 5.2.1, "Aspherical Surfaces").
 Its focus is the paraxial one, where the detector is. (With the convex face toward the
 beam the answer is not -n^2: there K = -1/n^2 focuses the plane wave inside the glass, and
-the flat face behind it adds spherical aberration of its own in the converging beam.)
+the flat face behind it adds spherical aberration of its own in the converging beam; the
+Seidel sum S_I = sum of -A^2 h Delta(u / n) over the surfaces, plus (n' - n) K c^3 h^4 for
+the conic (W. T. Welford, Aberrations of Optical Systems), vanishes for a thin lens at
+K = -(1 + (n - 1)^2 (n^2 - 1)) / n^2, -0.586 for N-BK7; -0.5833 at n = 1.5, where the
+real-ray trace of a 0.2 mm thick lens gives -0.5830.)
 """
 import argparse
 import math
@@ -89,20 +93,9 @@ def peak(scene, rays):
     return result.image[1, 1], result.stats
 
 
-def main(steps=30, lr=0.3, spacing=0.05, conic=0.0, verbose=True, betas=(0.5, 0.99), threads=1):
-    """Adam on the conic constant; returns a dict of the figures it prints. `threads`: torch's
-    threads meanwhile (restored at the end; None: as they are). One is as fast as more for
-    a trace of some 8,000 rays, and several times faster where the cores are busy."""
-    previous = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
-    try:
-        return _optimize(steps, lr, spacing, conic, verbose, betas)
-    finally:
-        torch.set_num_threads(previous)
-
-
-def _optimize(steps, lr, spacing, conic, verbose, betas):
+def main(steps=30, lr=0.3, spacing=0.05, conic=0.0, verbose=True, betas=(0.5, 0.99)):
+    """Adam on the conic constant from `conic`, `steps` steps of initial size `lr` with
+    `betas`, the beam's rays `spacing` mm apart; returns a dict of the figures it prints."""
     clock = time.perf_counter()
     say = print if verbose else (lambda *a, **k: None)
     glass = materials.glass("N-BK7")

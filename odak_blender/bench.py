@@ -356,6 +356,6 @@ def report(quick=False, mesh=True, sag=True, surfaces=True, waves=True):
         parts.append("\n### Rays with phase: the Huygens sum, the angular-spectrum propagator, phase after long paths\n")
         parts.append(_table(["method", "dtype", "size", "time", "rate", "worst error", "error measure"], bench_wave.rows(quick=quick),
                             ["method", "dtype", "size", "time_s", "rate", "worst_error", "note"],
-                            [str, str, str, _ms, lambda x: "-" if x != x else f"{x:.3g} /s", _e, str]))
+                            [str, str, str, _ms, str, _e, str]))
     parts.append("\nErrors are against an independent extended-precision (np.longdouble) reference on the same inputs.")
     return "\n".join(parts) + "\n"

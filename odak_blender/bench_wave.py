@@ -60,8 +60,8 @@ def huygens_rows(quick=False):
             error = float(np.max(np.abs(got - ref)) / np.max(np.abs(ref)))
             rows.append(dict(method="Huygens sum (Rayleigh-Sommerfeld I)", dtype=str(dtype).replace("torch.", ""),
                              size=f"{sources:,} samples x {pixels:,} pixels", time_s=seconds,
-                             rate=sources * pixels / seconds, worst_error=error,
-                             note="max |U - U_ref| / max |U_ref| over 16 pixels, L = 1000 mm"))
+                             rate=f"{sources * pixels / seconds:.3g} terms/s", worst_error=error,
+                             note="max abs(U - U_ref) / max abs(U_ref) over 16 pixels, L = 1000 mm"))
     return rows
 
 
@@ -97,8 +97,8 @@ def angular_spectrum_rows(quick=False):
                 keep = (lam_mm * FX) ** 2 + (lam_mm * FY) ** 2 < 1
                 e0 = float((spectrum.abs() ** 2 * keep).sum()) / (n * n)
             rows.append(dict(method=f"angular spectrum, {label}", dtype="complex128", size=f"{n} x {n}", time_s=seconds,
-                             rate=n * n / seconds, worst_error=abs(e1 - e0) / e0,
-                             note=f"|energy out - energy in| / energy in, z = {distance:g} mm, pitch {pitch * 1e3:g} um"))
+                             rate=f"{n * n / seconds:.3g} px/s", worst_error=abs(e1 - e0) / e0,
+                             note=f"abs(energy out - energy in) / energy in, z = {distance:g} mm, pitch {pitch * 1e3:g} um"))
     return rows
 
 
@@ -125,7 +125,7 @@ def phase_rows(quick=False):
             got = np.angle(field).astype(np.longdouble)
             error = np.abs(np.angle(np.exp(1j * (got - exact).astype(np.float64))))
             rows.append(dict(method=f"coherent trace, plane wave after {waves:.0e} wavelengths", dtype=str(dtype).replace("torch.", ""),
-                             size=f"{L:.4g} mm", time_s=result.stats["seconds"], rate=float("nan"),
+                             size=f"{L:.4g} mm", time_s=result.stats["seconds"], rate="-",
                              worst_error=float(error.max()), note="worst phase error at the pixels, rad"))
     return rows
 

@@ -50,19 +50,6 @@ Z_FOCUS = THICKNESS + FOCAL  # the paraxial focus (flat face first: the rear pri
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """These traces are small (1e3 to 3e4 rays, a Huygens sum of 1e7 to 3e7 terms): one
-    thread is about as fast as two on a quiet machine, and several times faster where the
-    cores are busy with other work (torch's threads then wait on each other; the trace's
-    own choice of threads, `threads="auto"`, covers neither traces under 65,536 rays nor
-    the Huygens sum, which runs after it). Restored afterwards."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(int(os.environ.get('PSF_THREADS', '1')))
-    yield
-    torch.set_num_threads(threads)
-
-
 def singlet(conic=0.0, radius=RADIUS):
     return Lens("singlet", [{"radius": math.inf}, {"radius": radius, "conic": conic}], [THICKNESS], [INDEX], DIAMETER)
 
@@ -208,7 +195,8 @@ def exit_field(convention="physical"):
 
 # The Huygens trace's rays: 20 um apart. (At 40 um the sum still passes its own sampling
 # check, but the pupil's edge, a staircase of 40 um cells, puts the peak half a wave out of
-# focus 2.1 % off its converged value; at 20 um it is within 0.05 % of it.)
+# focus 2.1 % above the ASM's of the same field, exit_field("trace"); at 20 um the three
+# cases here are within 0.05 % of it.)
 HUYGENS_SPACING = 0.02
 
 
@@ -350,7 +338,10 @@ def test_the_gradient_of_the_psf_peak_matches_central_differences(conic):
     """d(peak)/dK and d(peak)/dR (R the convex face's radius of curvature, K its conic
     constant, 0-d float64 tensors that require grad passed into the lens) by autograd
     through the coherent trace, against central differences of the traced peak (steps 1e-4):
-    relative error < 1e-3. K = 0 (a sphere) is the common starting point of a design."""
+    relative error < 1e-3. K = 0 (a sphere) is the common starting point of a design, and
+    was wrong until `Sag.normal_columns` kept the normal's normalization (of unit value but
+    a derivative c^2 r^2 / 2 in k) at k = 0 where k requires grad: autograd gave +4.8e-5
+    against -2.39e-3 there."""
     rays, _ = beam(0.1)
     z = Z_FOCUS
 
