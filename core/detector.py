@@ -63,13 +63,23 @@ class Detector(Surface):
         den = d[:, 2]
         ok = den != 0
         t = -o[:, 2] / torch.where(ok, den, 1.0)
-        ok = ok & (t > kernels.SELF_HIT_ULPS * kernels.eps(rays.origin) * rel.abs().amax(-1))
-        t = torch.where(ok, t, 0.0)
+        # A start closer than the rounding of its coordinates is on the plane (leaving it);
+        # where every t is beyond the largest such rounding, no ray's own need be formed.
+        tolerance = kernels.SELF_HIT_ULPS * kernels.eps(rays.origin)
+        far, span = t.detach(), rel.detach()
+        if not (span.numel() and float(far.min()) > tolerance * max(float(span.max()), -float(span.min()))):
+            ok = ok & (t > tolerance * kernels.inf_norm(rel))
+        if not kernels.allof(ok):
+            t = torch.where(ok, t, 0.0)
         x, y = torch.addcmul(o[:, 0], t, d[:, 0]), torch.addcmul(o[:, 1], t, d[:, 1])
         mask = ok & (x.abs() <= self.size[0] / 2) & (y.abs() <= self.size[1] / 2)
+        front = den < 0
+        if kernels.allof(mask):  # every ray lands: nothing to mask
+            point = rays.at(t)
+            return Hit(t, point, self.normal.expand_as(point), mask, front, torch.zeros_like(mask, dtype=torch.long))
         point = rays.at(torch.where(mask, t, 0.0))
         index = torch.where(mask, 0, -1)
-        return Hit(torch.where(mask, t, float("inf")), point, self.normal.expand_as(point), mask, mask & (den < 0), index)
+        return Hit(torch.where(mask, t, float("inf")), point, self.normal.expand_as(point), mask, mask & front, index)
 
     def pixel_coordinates(self, points):
         """Continuous pixel coordinates `(column, row)` `[m]` of points on the plane;
@@ -104,9 +114,10 @@ class Detector(Surface):
             base = base + group * (height * width)
         # The neighbours right and below (clamped only for an image one pixel wide or high).
         right, down = (1 if width > 1 else 0), (width if height > 1 else 0)
-        top, bottom = power * (1 - fr), power * fr
-        for offset, weight in ((0, top * (1 - fc)), (right, top * fc), (down, bottom * (1 - fc)), (down + right, bottom * fc)):
-            image = image.index_add(0, base + offset if offset else base, weight)
+        top, bottom, left = power * (1 - fr), power * fr, 1 - fc
+        # (in place: the image is this call's own, and index_add_'s gradient needs none of it)
+        for offset, weight in ((0, top * left), (right, top * fc), (down, bottom * left), (down + right, bottom * fc)):
+            image.index_add_(0, base + offset if offset else base, weight)
         return image.view(height, width) if group is None else image.view(groups, height, width)
 
     def pixel_centers(self):

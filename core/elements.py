@@ -366,6 +366,16 @@ class Lens(Element):
         o, d = first.to_local(origin, direction)
         return o, d
 
+    def _local_columns(self, origin, direction):
+        """`_local` as columns: `((x, y, z), (L, M, N))`, contiguous `[m]` tensors (the
+        second None without `direction`)."""
+        first = self.lens_surfaces[0]
+        if first.identity:  # (a column of the difference is the difference of the columns)
+            return (tuple(origin[:, i] - first.position[i] for i in range(3)),
+                    None if direction is None else tuple(direction[:, i].contiguous() for i in range(3)))
+        o = first.to_local(origin)
+        return kernels.columns(o), None if direction is None else kernels.columns(first.vector_to_local(direction))
+
     def _z_range(self):
         """(z_min, z_max) of the solid in the lens frame."""
         lo = min(vz + s._bracket_slab()[0] for vz, s in zip(self.vertex_z, self.lens_surfaces))
@@ -376,22 +386,36 @@ class Lens(Element):
         """The nearest hit on the surfaces and the edge. Rays that all start before the
         solid (z below its lowest point) can meet only the first surface or the edge first
         (to reach another surface inside the diameter they cross the first); rays all after
-        it, only the last surface or the edge. Others are tested against everything."""
-        o, d = self._local(rays.origin, rays.direction)
+        it, only the last surface or the edge. Others are tested against everything.
+
+        The hits of rays that all enter through the first surface (a conic) are found on
+        columns (`_front_hits`); their record keeps those columns (`Hit.local`) for
+        `interact`, which goes on from them."""
         N = len(self.lens_surfaces)
         z_lo, z_hi = self._z_range()
+        leaves = leaving is not None and kernels.anyof(leaving >= 0)
+        first = self.lens_surfaces[0]
+        if not leaves and not first.aspheric_terms:
+            oc, dc = self._local_columns(rays.origin, rays.direction)
+            if kernels.allof(oc[2] < z_lo):
+                lean = self._front_hits(oc, dc, z_lo)
+                if lean is not None:
+                    # The hits' columns in the lens frame, from the hit points (as `interact`
+                    # would find them from the record: the same numbers either way).
+                    t, mask = lean
+                    point = rays.at(t)
+                    (x, y, z), _ = self._local_columns(point, None)
+                    normal = first.normal_columns(x, y, z)
+                    hit = make_hit(rays, t, mask, first.to_world(torch.stack(normal, -1)), point=point)
+                    hit.local = (x, y, z) + dc + normal
+                    return hit
+        o, d = self._local(rays.origin, rays.direction)
         candidates = range(N)
-        if leaving is None or not bool((leaving >= 0).any()):
-            if bool((o[:, 2] < z_lo).all()):
+        if not leaves:
+            if kernels.allof(o[:, 2] < z_lo):
                 candidates = [0]
-            elif bool((o[:, 2] > z_hi).all()):
+            elif kernels.allof(o[:, 2] > z_hi):
                 candidates = [N - 1]
-        if candidates == [0] and not self.lens_surfaces[0].aspheric_terms:
-            lean = self._front_hits(o, d, z_lo, z_hi)
-            if lean is not None:
-                t, mask, normal = lean
-                return make_hit(rays, t, mask, self.lens_surfaces[0].to_world(normal),
-                                torch.where(mask, torch.zeros_like(t, dtype=torch.long), torch.full_like(t, -1, dtype=torch.long)))
         best_t = best_j = None
         vt = self.vertex_t
         scale = kernels.inf_norm(rays.origin)
@@ -408,7 +432,7 @@ class Lens(Element):
         if not (candidates == [0] and self._clear_of_edge(o, d, z_lo, z_hi)):
             t, ok = self.edge.local_intersect(o, d, None if leaving is None else leaving == N)
             closer = ok & (t < best_t)
-            if bool(closer.any()):
+            if kernels.anyof(closer):
                 best_t, best_j = torch.where(closer, t, best_t), torch.where(closer, N, best_j)
         mask = best_j >= 0
         t = torch.where(mask, best_t, torch.zeros_like(best_t))
@@ -416,13 +440,16 @@ class Lens(Element):
         normal = self._local_normal(p, best_j)
         return make_hit(rays, t, mask, self.lens_surfaces[0].to_world(normal), best_j)
 
-    def _front_hits(self, o, d, z_lo, z_hi):
-        """Hits on the first surface (a conic) of rays that all start before the solid, on
-        columns: `(t, mask, local normal)`, or None where the general search is needed (a
-        ray may reach the edge, or meets the conic's sheet twice inside the aperture)."""
-        o, d = kernels.columns(o), kernels.columns(d)
-        if not self._clear_of_edge(o, d, z_lo, z_hi):
-            return None
+    def _front_hits(self, o, d, z_lo):
+        """Hits on the first surface (a conic) of rays that all start before the solid
+        (below z_lo), from their local columns `o`, `d`: `(t, mask)` (t = 0 for a miss),
+        or None where the general search is needed: a ray may meet the edge first, or
+        meets the conic's sheet twice inside the aperture.
+
+        A ray that meets the surface inside the aperture cannot meet the edge cylinder
+        before: from where it is inside the cylinder (its start, or its crossing of the
+        plane z_lo below every rim) to the hit, r^2 is convex along the line, and r <= R
+        at both ends. A ray along -z (or across) from below z_lo never reaches the solid."""
         s = self.lens_surfaces[0]
         c, k = s.curvature, s.conic
         ck = c * (1.0 + k)
@@ -430,16 +457,21 @@ class Lens(Element):
         L, M, N = d
         t1, t2, real, _ = kernels.conic_roots(o, d, c, k)
         R2 = (self.diameter / 2) ** 2
-
-        def on_sheet(t):
-            xa, ya, za = torch.addcmul(x, t, L), torch.addcmul(y, t, M), torch.addcmul(z, t, N)
-            return real & (t > 0) & (ck * za <= 1.0) & (torch.addcmul(xa * xa, ya, ya) <= R2), xa, ya, za
-
-        ok1, xa, ya, za = on_sheet(t1)
-        ok2 = on_sheet(t2)[0]
-        if bool((ok2 & (~ok1 | (t2 < t1))).any()):
-            return None
-        return torch.where(ok1, t1, 0.0), ok1, torch.stack(s.normal_columns(xa, ya, za), -1)
+        xa, ya, za = torch.addcmul(x, t1, L), torch.addcmul(y, t1, M), torch.addcmul(z, t1, N)
+        ok1 = real & (t1 > 0) & (ck * za <= 1.0) & (torch.addcmul(xa * xa, ya, ya) <= R2)
+        away = N <= 0
+        if not kernels.allof((ok1 & (torch.addcmul(x * x, y, y) <= R2)) | away):
+            ahead, inside = self._inside_edge_at(o, d, (z_lo,))
+            if not kernels.allof((ok1 & inside) | ~ahead):
+                return None
+        # The other root, where it is on the conic's sheet through the vertex, in front.
+        two = real & (t2 > 0) & (ck * torch.addcmul(z, t2, N) <= 1.0)
+        if kernels.anyof(two):
+            x2, y2 = torch.addcmul(x, t2, L), torch.addcmul(y, t2, M)
+            ok2 = two & (torch.addcmul(x2 * x2, y2, y2) <= R2)
+            if kernels.anyof(ok2 & (~ok1 | (t2 < t1))):
+                return None
+        return torch.where(ok1, t1, 0.0), ok1
 
     def _local_normal(self, p, j):
         """Unit normals (lens frame) at local points on surface j (the edge: outward)."""
@@ -447,28 +479,30 @@ class Lens(Element):
         normal = None
         for k, (vz, s) in enumerate(zip(self.vertex_t, self.lens_surfaces)):
             here = j == k
-            if bool(here.all()):
+            if kernels.allof(here):
                 return s.local_normal(_shift(p, vz))
-            if bool(here.any()):
+            if kernels.anyof(here):
                 n_k = s.local_normal(_shift(p, vz))
                 normal = n_k if normal is None else torch.where(here.unsqueeze(-1), n_k, normal)
         normal = torch.zeros_like(p) if normal is None else normal
         edge = j == N
-        if bool(edge.any()):
+        if kernels.anyof(edge):
             radial = torch.stack((p[:, 0], p[:, 1], torch.zeros_like(p[:, 0])), -1) / self.edge.radius
             normal = torch.where(edge.unsqueeze(-1), radial, normal)
         return normal
 
     def residual(self, points, index):
-        out = torch.zeros(points.shape[0], dtype=points.dtype, device=points.device)
-        for j, s in enumerate(self.lens_surfaces):
+        out = None
+        N = len(self.lens_surfaces)
+        for j in range(N + 1):  # the surfaces, then the edge
             here = index == j
-            if bool(here.any()):
-                out = torch.where(here, s.residual(points), out)
-        edge = index == len(self.lens_surfaces)
-        if bool(edge.any()):
-            out = torch.where(edge, self.edge.residual(points), out)
-        return out
+            if not kernels.anyof(here):
+                continue
+            surface = self.edge if j == N else self.lens_surfaces[j]
+            if out is None and kernels.allof(here):  # all on one surface
+                return surface.residual(points)
+            out = torch.where(here, surface.residual(points), 0.0 if out is None else out)
+        return torch.zeros(points.shape[0], dtype=points.dtype, device=points.device) if out is None else out
 
     def interact(self, bounce, rows, hit):
         """Edge hits are absorbed; a surface hit refracts from the ray's medium into the
@@ -477,26 +511,28 @@ class Lens(Element):
         lies inside the aperture and no reflection turns them (see `_onward`)."""
         N = len(self.lens_surfaces)
         edge = hit.index == N
-        if bool(edge.any()):
+        if kernels.anyof(edge):
             bounce.stop(rows[edge], "absorbed")
-        on = ~edge
-        if not bool(on.any()):
-            return
-        if not bool(on.all()):
+            on = ~edge
+            if not kernels.anyof(on):
+                return
             rows, hit = rows[on], hit.select(on)
         j = hit.index
         forward = hit.front
-        if N > 1 and bool((forward & (j == 0)).all()) and bool((bounce.medium.index_select(0, rows) == self.media[0]).all()):
+        if (N > 1 and kernels.allof(forward & (j == 0))
+                and kernels.allof(kernels.pick_rows(bounce.medium, rows) == self.media[0])):
             # The common case: every ray enters through the front from outside: the first
-            # refraction too is done on columns, with the others.
-            self._onward(bounce, rows, hit.point, bounce.direction.index_select(0, rows), refract_first=True)
+            # refraction too is done on columns, with the others (from the columns of the
+            # hits, where the record keeps them).
+            self._onward(bounce, rows, hit.point, kernels.pick_rows(bounce.direction, rows), refract_first=True,
+                         local=hit.local)
             return
         media = torch.tensor(self.media, device=j.device)
         into = torch.where(forward, media[j + 1], media[j])
         direction, reflected = refract_rows(bounce, rows, hit.normal, bounce.index(rows), bounce.index(rows, into))
         go = forward & ~reflected & (j == 0)
-        onward = N > 1 and bool(go.any())
-        if onward and bool(go.all()):  # the common case: every ray entered through the front
+        onward = N > 1 and kernels.anyof(go)
+        if onward and kernels.allof(go):  # the common case: every ray entered through the front
             self._onward(bounce, rows, hit.point, direction)
             return
         medium = torch.where(reflected, bounce.medium.index_select(0, rows), into)
@@ -504,9 +540,11 @@ class Lens(Element):
         if onward:
             self._onward(bounce, rows[go], hit.point[go], direction[go])
 
-    def _onward(self, bounce, rows, point, direction, refract_first=False):
+    def _onward(self, bounce, rows, point, direction, refract_first=False, local=None):
         """Sequential tracing from surface 0 (rays just refracted forward into gap 1, their
-        new state not yet written).
+        new state not yet written; with `refract_first`, rays on surface 0 still to refract
+        into it, and `local`, where given, their columns in the lens frame with the normal's
+        there, `Hit.local` of `intersect`).
 
         At each step the ray, on surface j inside the aperture, is checked not to meet
         surface j again, then meets surface j + 1: inside the aperture, the segment stays
@@ -521,9 +559,12 @@ class Lens(Element):
         first = self.lens_surfaces[0]
         tracer = bounce.tracer
         vt = self.vertex_t
-        o, d = first.to_local(point, direction)
-        x, y, z = kernels.columns(o)
-        L, M, Nz = kernels.columns(d)
+        normal0 = None
+        if local is not None:
+            x, y, z, L, M, Nz = local[:6]
+            normal0 = local[6:]
+        else:
+            (x, y, z), (L, M, Nz) = self._local_columns(point, direction)
         R2 = (self.diameter / 2) ** 2
         # Indices of refraction: numbers where every ray sees the same (no dispersion, or one
         # wavelength), else per ray from the trace's table.
@@ -537,7 +578,7 @@ class Lens(Element):
             """Write the state of the rows not in `keep_mask` (on surface j, refracted into
             gap j + 1) and keep the others."""
             nonlocal rows, x, y, z, L, M, Nz, wl
-            if keep_mask is None or bool(keep_mask.all()):
+            if keep_mask is None or kernels.allof(keep_mask):
                 return
             out = (~keep_mask).nonzero().squeeze(1)
             self._write(bounce, rows.index_select(0, out), first, *(v.index_select(0, out) for v in (x, y, z, L, M, Nz)),
@@ -547,13 +588,14 @@ class Lens(Element):
             if wl is not None:
                 wl = wl.index_select(0, keep)
 
-        def refract(surface, xs, ys, zs, L, M, Nz, n1, n2):
+        def refract(surface, xs, ys, zs, L, M, Nz, n1, n2, n=None):
             """Snell (and Fresnel) at `surface`, at the local columns of the hit relative to
-            its vertex: the new direction's columns and the reflected mask."""
-            n = surface.normal_columns(xs, ys, zs)
+            its vertex (or its normal's columns `n` there): the new direction's columns and
+            the reflected mask."""
+            n = surface.normal_columns(xs, ys, zs) if n is None else n
             out, tir, cos_i, cos_t = kernels.snell_columns((L, M, Nz), n, n1, n2)
             reflected = fresnel_choice(tracer, tir, cos_i, cos_t, n1, n2, rows)
-            if reflected is not tir and bool((reflected & ~tir).any()):
+            if reflected is not tir and kernels.anyof(reflected & ~tir):
                 # Fresnel's reflections (total internal ones are mirrored already).
                 two = 2.0 * torch.addcmul(torch.addcmul(L * n[0], M, n[1]), Nz, n[2])
                 mirror = (L - two * n[0], M - two * n[1], Nz - two * n[2])
@@ -563,8 +605,9 @@ class Lens(Element):
         cos_t = None  # |cos| of the angle between each ray and the normal where it last refracted
         if refract_first:
             s0 = self.lens_surfaces[0]
-            L, M, Nz, reflected, cos_t = refract(s0, x, y, z, L, M, Nz, n_of(self.media[0], wl), n_of(self.media[1], wl))
-            if bool(reflected.any()):
+            L, M, Nz, reflected, cos_t = refract(s0, x, y, z, L, M, Nz, n_of(self.media[0], wl), n_of(self.media[1], wl),
+                                                 normal0)
+            if kernels.anyof(reflected):
                 back = reflected.nonzero().squeeze(1)
                 self._write(bounce, rows.index_select(0, back), first, *(v.index_select(0, back) for v in (x, y, z, L, M, Nz)),
                             self.media[0], 0)
@@ -608,17 +651,20 @@ class Lens(Element):
                 ck = c * (1.0 + k)
                 # The root through the vertex sheet (checked below); the far one is never
                 # met first from inside the lens.
-                t, _, real, _ = kernels.conic_roots((x, y, zz), (L, M, Nz), c, k)
+                t, _, real, _ = kernels.conic_roots((x, y, zz), (L, M, Nz), c, k, far=False)
                 ok = real & (t > 0)
             xn, yn, zn = torch.addcmul(x, t, L), torch.addcmul(y, t, M), torch.addcmul(zz, t, Nz)
             r2 = torch.addcmul(xn * xn, yn, yn)
             ok = ok & (r2 <= R2)
+            ckz = None
             if not nxt.aspheric_terms:
-                ok = ok & (ck * zn <= 1.0)
-            if not bool(ok.all()):
+                ckz = ck * zn
+                ok = ok & (ckz <= 1.0)
+            if not kernels.allof(ok):
                 hand_back(ok, j)
                 keep = ok.nonzero().squeeze(1)
                 t, xn, yn, zn, r2 = (v.index_select(0, keep) for v in (t, xn, yn, zn, r2))
+                ckz = None if ckz is None else ckz.index_select(0, keep)
             if rows.numel() == 0:
                 return
             tracer.travel(bounce, rows, t, n_of(self.media[j + 1], wl), self.media[j + 1])
@@ -630,13 +676,15 @@ class Lens(Element):
                 tracer.note_residual(nxt.local_residual(torch.stack((xn, yn, zn), -1)))
             else:
                 # |F| / 2 at the hit is its distance from the surface, to first order.
-                tracer.note_residual(torch.addcmul(c * r2, ck * zn - 2.0, zn).abs() * 0.5)
+                tracer.note_residual(torch.addcmul(c * r2, ckz - 2.0, zn).abs().max() * 0.5)
             x, y, z = xn, yn, zn + vz1
             if start is not None:
                 tracer.draw(rows, start, first.position + first.to_world(torch.stack((x, y, z), -1)))
             # 3. Refract at surface j + 1 into the gap after it (unit vectors, closed form).
-            L2, M2, N2, reflected, cos_t = refract(nxt, xn, yn, zn, L, M, Nz, n_of(self.media[j + 1], wl), n_of(self.media[j + 2], wl))
-            if bool(reflected.any()):
+            normal = None if ckz is None else nxt.normal_columns(xn, yn, zn, ckz=ckz)
+            L2, M2, N2, reflected, cos_t = refract(nxt, xn, yn, zn, L, M, Nz, n_of(self.media[j + 1], wl), n_of(self.media[j + 2], wl),
+                                                   normal)
+            if kernels.anyof(reflected):
                 # The reflected rays stay in gap j + 1, on surface j + 1: handed back.
                 back = reflected.nonzero().squeeze(1)
                 self._write(bounce, rows.index_select(0, back), first, *(v.index_select(0, back) for v in (x, y, z, L2, M2, N2)),
@@ -678,14 +726,15 @@ class Lens(Element):
         if rows.numel() == 0:
             return
         ahead, inside = self._inside_edge_at(o, d, (self._z_range()[1],))
-        bounce.skip(rows[ahead & inside])
+        clear = ahead & inside
+        bounce.skip(rows if kernels.allof(clear) else rows[clear])
 
     def _clear_of_edge(self, o, d, z_lo, z_hi):
         """True when every ray (all starting before the solid) stays inside the edge
         cylinder over the solid's z range, or never gets there: r <= R at both ends of the
         range means r <= R between them."""
         ahead, inside = self._inside_edge_at(kernels.columns(o), kernels.columns(d), (z_lo, z_hi))
-        return bool((inside | ~ahead).all())
+        return kernels.allof(inside | ~ahead)
 
     def _inside_edge_at(self, o, d, zs):
         """For rays (local columns `o`, `d`): whether they travel along +z, and whether,
@@ -695,11 +744,12 @@ class Lens(Element):
         ahead = N > 0
         inv = 1.0 / torch.where(ahead, N, 1.0)
         R2 = (self.diameter / 2) ** 2
-        inside = torch.ones_like(ahead)
+        inside = None
         for z in zs:
             t = ((z - z0) * inv).clamp(min=0)
             x, y = torch.addcmul(x0, t, L), torch.addcmul(y0, t, M)
-            inside = inside & (torch.addcmul(x * x, y, y) <= R2)
+            at = torch.addcmul(x * x, y, y) <= R2
+            inside = at if inside is None else inside & at
         return ahead, inside
 
 def _shift(p, vz):

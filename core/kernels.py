@@ -23,6 +23,23 @@ def dot(a, b):
     return (a * b).sum(-1)
 
 
+def anyof(mask):
+    """`bool(mask.any())` for a bool tensor, read as bytes: torch reduces a bool tensor
+    element by element, a uint8 one with vector instructions (about 20x faster on a chunk)."""
+    return bool(mask.view(torch.uint8).any())
+
+
+def allof(mask):
+    """`bool(mask.all())` for a bool tensor, read as bytes (see `anyof`)."""
+    return bool(mask.view(torch.uint8).all())
+
+
+def pick_rows(tensor, rows):
+    """`tensor.index_select(0, rows)` for sorted, distinct `rows` (as a trace's rows are):
+    the tensor itself where they are all of its rows."""
+    return tensor if rows.numel() == tensor.shape[0] else tensor.index_select(0, rows)
+
+
 def dot3(a, b):
     """`dot` over a last dimension of 3, by columns: a few times faster for long
     `[k, 3]` tensors, whose rows are too short for a reduction to pay."""
@@ -290,33 +307,41 @@ def refract_spencer_murty(direction, normal, n1, n2, tolerance=1e-2, max_iterati
     return out, iterations, converged
 
 
-def conic_roots(origin, direction, c, k):
+def conic_roots(origin, direction, c, k, far=True):
     """Both roots of a ray with the conic of revolution `c (x^2 + y^2 + (1 + k) z^2) = 2 z`
     (vertex at the origin, axis z; curvature c, conic constant k), from the quadratic
     `H t^2 - 2 G t + F = 0` with F the conic's value at the start, G and H from the
-    direction (origin and direction `[..., 3]` in the vertex frame).
+    direction (origin and direction `[..., 3]` in the vertex frame, or tuples of columns).
 
     Returns `(t1, t2, real, q)`: `t1 = F / q` and `t2 = q / H` with `q = G + sign(G) sqrt(G^2 - H F)`
     (no cancellation in either; Press et al., Numerical Recipes 3rd ed., sec. 5.6). For a
     start on the surface t1 is the start itself (~0) and t2 the other crossing. Where H = 0
     (a flat surface, or a paraboloid and a ray along its axis) there is one root, t1, and
-    t2 is +inf. `real` is false where the line misses the conic. NaN-free gradients.
+    t2 is +inf. `real` is false where the line misses the conic. `far=False`: t1 only
+    (t2 is None). NaN-free gradients.
     """
     x, y, z = columns(origin)
     L, M, N = columns(direction)
-    ck = c * (1.0 + k)
-    ckz = ck * z
-    F = torch.addcmul(c * torch.addcmul(x * x, y, y), ckz - 2.0, z)
-    G = N - torch.addcmul(c * torch.addcmul(x * L, y, M), ckz, N)
-    H = torch.addcmul(c * torch.addcmul(L * L, M, M), ck * N, N)
+    if not (isinstance(k, torch.Tensor) and k.requires_grad) and float(k) == 0:  # a sphere: c |p|^2 - 2 z, fewer operations
+        F = torch.add(c * torch.addcmul(torch.addcmul(x * x, y, y), z, z), z, alpha=-2.0)
+        G = N - c * torch.addcmul(torch.addcmul(x * L, y, M), z, N)
+        H = c * torch.addcmul(torch.addcmul(L * L, M, M), N, N)
+    else:
+        ck = c * (1.0 + k)
+        ckz = ck * z
+        F = torch.addcmul(c * torch.addcmul(x * x, y, y), ckz - 2.0, z)
+        G = N - torch.addcmul(c * torch.addcmul(x * L, y, M), ckz, N)
+        H = torch.addcmul(c * torch.addcmul(L * L, M, M), ck * N, N)
     disc = G * G - H * F
     real = disc >= 0
-    # Clamping at the smallest normal number keeps sqrt's gradient finite for the misses.
+    # Clamping at the smallest normal number keeps sqrt's gradient finite for the misses,
+    # and keeps q from 0: |q| >= sqrt(tiny), so F / q needs no guard.
     q = G + disc.clamp(min=torch.finfo(disc.dtype).tiny).sqrt().copysign(G)
-    zero = q == 0
-    t1 = torch.where(zero, 0.0, F / (q + zero))
+    t1 = F / q
+    if not far:
+        return t1, None, real, q
     has_two = H != 0
-    t2 = torch.where(has_two, q / (H + ~has_two), float("inf"))
+    t2 = q / H if allof(has_two) else torch.where(has_two, q / (H + ~has_two), float("inf"))
     return t1, t2, real, q
 
 
@@ -383,16 +408,26 @@ def snell_columns(direction, normal, n1, n2):
     L, M, N = columns(direction)
     nx, ny, nz = columns(normal)
     dn = torch.addcmul(torch.addcmul(L * nx, M, ny), N, nz)
-    sign = torch.where(dn > 0, -1.0, 1.0).to(dn.dtype)  # turns the normal against the ray
+    against = dn > 0  # where the normal is turned against the ray
     cos_i = dn.abs()
     mu = torch.as_tensor(n1, dtype=dn.dtype, device=dn.device) / torch.as_tensor(n2, dtype=dn.dtype, device=dn.device)
-    k = torch.addcmul((1.0 - mu) * (1.0 + mu), mu * mu, cos_i * cos_i)
+    k = torch.addcmul((1.0 - mu) * (1.0 + mu), mu * mu, dn * dn)
     tir = k < 0
     root = k.clamp(min=torch.finfo(k.dtype).tiny).sqrt()
-    g = torch.where(tir, 2.0 * cos_i, mu * cos_i - root) * sign
-    scale = torch.where(tir, 1.0, mu)
+    # g = (mu cos_i - root) sign = +-root - mu dn (+root where the normal is turned against
+    # the ray); each ray gets the same numbers on every branch, whatever the other rays.
+    if not anyof(against) and not anyof(tir):  # the common case, in fewer operations: g = -(root + mu dn)
+        h = torch.addcmul(root, mu, dn)
+        out = (torch.addcmul(mu * L, h, nx, value=-1.0), torch.addcmul(mu * M, h, ny, value=-1.0),
+               torch.addcmul(mu * N, h, nz, value=-1.0))
+        return out, tir, cos_i, root
+    g = torch.addcmul(torch.where(against, root, -root), mu, dn, value=-1.0)
+    scale, cos_t = mu, root
+    if anyof(tir):  # the mirror: g = -2 dn, the direction's own scale
+        g = torch.where(tir, -2.0 * dn, g)
+        scale, cos_t = torch.where(tir, 1.0, mu), torch.where(tir, 0.0, root)
     out = (torch.addcmul(scale * L, g, nx), torch.addcmul(scale * M, g, ny), torch.addcmul(scale * N, g, nz))
-    return out, tir, cos_i, torch.where(tir, 0.0, root)
+    return out, tir, cos_i, cos_t
 
 
 def refract_unit(direction, normal, n1, n2):

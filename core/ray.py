@@ -86,6 +86,11 @@ class Hit:
     and `normal` `[m, 3]` (normal unit, outward / by the right-hand rule, whichever side
     the ray came from; only meaningful where `mask`); `front` `[m]` true where the ray
     met the side the normal points to; `index` `[m]` the primitive hit (-1 for a miss).
+
+    `local`: what the element that made the record keeps for its own interaction, or
+    None (a lens: the columns of its local frame at the hits). Not a field: `select`,
+    `nearest` and the tracer's gathering make new records, without it, so an element
+    finds it only on its own record of the same rays.
     """
 
     t: torch.Tensor
@@ -94,6 +99,7 @@ class Hit:
     mask: torch.Tensor
     front: torch.Tensor
     index: torch.Tensor
+    local = None
 
     def __len__(self):
         return self.t.shape[0]

@@ -189,3 +189,107 @@ def save_image(filename, image, cmin=0.0, cmax=255.0, color_depth=8):
         raise ValueError(f"filename: expected a .png file name, got {filename!r}")
     write_atomic(filename, _png_bytes(image_to_array(image, cmin, cmax, color_depth)))
     return True
+
+
+def _png_header(data):
+    """(width, height, bit depth, colour type, interlace) of PNG file bytes, or None for another format."""
+    if data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
+        return None
+    width, height, depth, colour, _, _, interlace = struct.unpack(">IIBBBBB", data[16:29])
+    return width, height, depth, colour, interlace
+
+
+def _paeth(a, b, c):
+    p = a + b - c
+    pa, pb, pc = np.abs(p - a), np.abs(p - b), np.abs(p - c)
+    return np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, c))
+
+
+def _decode_png16(data, width, height, channels):
+    """The samples `[H, W, C]` uint16 of a non-interlaced 16-bit PNG (Pillow reduces colour
+    ones to 8 bits): its IDAT chunks inflated and each row's filter undone."""
+    chunks, position = [], 8
+    while position < len(data):
+        length, kind = struct.unpack(">I4s", data[position:position + 8])
+        if kind == b"IDAT":
+            chunks.append(data[position + 8:position + 8 + length])
+        if kind == b"IEND":
+            break
+        position += 12 + length
+    raw = np.frombuffer(zlib.decompress(b"".join(chunks)), np.uint8)
+    stride, step = width * channels * 2, channels * 2
+    raw = raw[:height * (stride + 1)].reshape(height, stride + 1)
+    out = np.zeros((height, stride), np.int64)
+    prior = np.zeros(stride, np.int64)
+    for row in range(height):
+        kind, line = raw[row, 0], raw[row, 1:].astype(np.int64)
+        if kind == 0:
+            current = line
+        elif kind == 2:
+            current = (line + prior) % 256
+        elif kind == 1:
+            current = np.cumsum(line.reshape(-1, step), axis=0).reshape(-1) % 256
+        elif kind in (3, 4):
+            current = line.copy()
+            for x in range(0, stride, step):  # each pixel depends on the one to its left
+                left = current[x - step:x] if x else np.zeros(step, np.int64)
+                up = prior[x:x + step]
+                if kind == 3:
+                    current[x:x + step] = (line[x:x + step] + (left + up) // 2) % 256
+                else:
+                    corner = prior[x - step:x] if x else np.zeros(step, np.int64)
+                    current[x:x + step] = (line[x:x + step] + _paeth(left, up, corner)) % 256
+        else:
+            raise ValueError(f"image: a PNG row with the unknown filter type {int(kind)}")
+        out[row] = current
+        prior = current
+    pairs = out.reshape(height, width, channels, 2)
+    return (pairs[..., 0] * 256 + pairs[..., 1]).astype(np.uint16)
+
+
+def load_image(fn, normalizeby=0.0, torch_style=False):
+    """Read an image file (PNG, JPEG, or any format Pillow reads) into a float32 tensor.
+
+    The samples keep their stored values (0..255 for 8 bits, 0..65535 for 16-bit PNGs;
+    no gamma or EXIF rotation is applied): `[H, W]` for a grey image, `[H, W, C]` with the
+    channels in R, G, B (, A) order otherwise (palette images become RGB, or RGBA where
+    they have transparency). `normalizeby` (not 0) divides every sample; `torch_style`
+    puts the channels first, `[C, H, W]` (a grey image stays `[H, W]`). As Odak's
+    `load_image`, which reads through OpenCV; this reads through Pillow, and decodes a
+    16-bit colour PNG itself so that it keeps all 16 bits.
+    """
+    from PIL import Image
+
+    try:
+        with open(os.fspath(fn), "rb") as stream:
+            data = stream.read()
+    except (OSError, TypeError) as error:
+        raise ValueError(f"fn: could not read an image file from {fn!r} ({error})") from None
+    header = _png_header(data)
+    if header is not None and header[2] == 16 and header[3] in (2, 4, 6) and header[4] == 0:
+        width, height, _, colour, _ = header
+        array = _decode_png16(data, width, height, {2: 3, 4: 2, 6: 4}[colour])
+    else:
+        import io
+
+        try:
+            picture = Image.open(io.BytesIO(data))
+            picture.load()
+        except Exception as error:  # Pillow raises many kinds for a file it cannot read
+            raise ValueError(f"fn: {fn!r} is not an image file that can be read ({error})") from None
+        mode = picture.mode
+        if mode == "P":
+            picture = picture.convert("RGBA" if "transparency" in picture.info else "RGB")
+        elif mode == "PA":
+            picture = picture.convert("RGBA")
+        elif mode == "1":
+            picture = picture.convert("L")
+        elif mode in ("CMYK", "YCbCr", "LAB", "HSV"):
+            picture = picture.convert("RGB")
+        array = np.asarray(picture)
+    image = torch.from_numpy(array.astype(np.float64)).float()
+    if normalizeby != 0.0:
+        image = image / float(normalizeby)
+    if torch_style and image.ndim > 2:
+        image = image.permute(2, 0, 1).contiguous()
+    return image

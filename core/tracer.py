@@ -91,7 +91,8 @@ class Bounce:
     def __init__(self, tracer, rays, hit):
         self.tracer, self.rays, self.hit = tracer, rays, hit
         m = len(rays)
-        self.origin = torch.where(hit.mask.unsqueeze(-1), hit.point, rays.origin)
+        # (where every ray hits, the hit points as they are: writes copy them first, see `_put`)
+        self.origin = hit.point if kernels.allof(hit.mask) else torch.where(hit.mask.unsqueeze(-1), hit.point, rays.origin)
         self.direction = rays.direction
         self.medium = tracer.medium
         self.alive = hit.mask.clone()
@@ -103,11 +104,11 @@ class Bounce:
 
     def index(self, rows, medium=None):
         """Index of refraction `[k]` of `medium` (ids `[k]`, default the rays' current) for `rows`."""
-        medium = self.medium.index_select(0, rows) if medium is None else medium
+        medium = kernels.pick_rows(self.medium, rows) if medium is None else medium
         return self.tracer.index_of(medium, rows)
 
     def power_of(self, rows):
-        return self.tracer.power.index_select(0, rows)
+        return kernels.pick_rows(self.tracer.power, rows)
 
     def set(self, rows, origin=None, direction=None, medium=None, leaving=None):
         """New values for `rows`: a differentiable scatter where gradients flow, else in place."""
@@ -122,8 +123,8 @@ class Bounce:
 
     def stop(self, rows, account):
         """The rays of `rows` end here; their power goes to `account` ('absorbed', 'detected')."""
-        self.alive = self.alive.index_put((rows,), torch.zeros_like(rows, dtype=torch.bool))
-        self.tracer.totals[account] = self.tracer.totals[account] + self.tracer.power.index_select(0, rows).sum()
+        self.alive = self.alive.index_fill(0, rows, False)
+        self.tracer.totals[account] = self.tracer.totals[account] + kernels.pick_rows(self.tracer.power, rows).sum()
         self.tracer.counts[account] += rows.numel()
 
     def add_phase(self, rows, phase):
@@ -143,7 +144,9 @@ class Bounce:
     def skip(self, rows):
         """The rays of `rows` are certified not to meet the current element on their next
         segment: the next bounce does not test them against it."""
-        if rows.numel():
+        if rows.numel() == self.skipped.shape[1]:
+            self.skipped[self.element] = True
+        elif rows.numel():
             self.skipped[self.element, rows] = True
 
 
@@ -240,7 +243,7 @@ class Tracer:
     def index_of(self, medium, rows):
         if self.n_table.ndim == 1:
             return self.n_table.index_select(0, medium)
-        return self.n_table[medium, self.wavelength_of.index_select(0, self.ids.index_select(0, rows))]
+        return self.n_table[medium, self.wavelength_rows(rows)]
 
     def per_ray_index(self):
         """True when indices differ from ray to ray (several wavelengths in a dispersive scene)."""
@@ -252,7 +255,7 @@ class Tracer:
 
     def wavelength_rows(self, rows):
         """Per row, the index of its distinct wavelength (a column of the index table)."""
-        return self.wavelength_of.index_select(0, self.ids.index_select(0, rows))
+        return self.wavelength_of.index_select(0, kernels.pick_rows(self.ids, rows))
 
     def wavelength_of_rows(self, rows):
         """The wavelengths of `rows` in scene units `[k]`."""
@@ -318,8 +321,10 @@ class Tracer:
             p, d, a = pick(points), pick(direction), pick(area)
             huygens_sampling(p, d, a, normal, pixels, w, self.unit)
             amp = pick(amplitude)
+            # (distances from the plane's point, not the samples' mean: the same for every
+            # share of the samples, so a sharded trace's sum is this one, core.distributed)
             field = wave.huygens(p, torch.complex(amp, torch.zeros_like(amp)), pixels, w, normal, opl=pick(opl),
-                                 unit=self.unit)
+                                 unit=self.unit, origin=self.huygens_plane.point)
             out[w] = field.view(height, width) * root
         return out
 
@@ -350,6 +355,8 @@ class Tracer:
     def travel(self, bounce, rows, t, n=None, medium=None):
         """Rays of `rows` moved `t` through their current medium (or `medium`, an id; index
         `n`, default looked up): optical path and absorption."""
+        if not self.tracks_travel():
+            return
         if self.opl is not None:
             n = bounce.index(rows) if n is None else n
             self.opl = self.opl.index_put((rows,), self.opl.index_select(0, rows) + n * t, accumulate=False)
@@ -362,6 +369,11 @@ class Tracer:
             kept = power * torch.exp(-alpha * t)
             self.totals["absorbed"] = self.totals["absorbed"] + (power - kept).sum()
             self.power = self.power.index_put((rows,), kept)
+
+    def tracks_travel(self):
+        """Whether moving rays changes any state the trace keeps (optical paths, tube
+        lengths, absorption in glass); where not, `travel` has nothing to do."""
+        return self.opl is not None or self.length is not None or self.alpha_table is not None
 
     def draw(self, rows, start, end):
         """Keep the segments `start -> end` of the `rows` whose emitted ray is drawn."""
@@ -376,39 +388,60 @@ class Tracer:
 
     # ---------------------------------------------------------------- the loop
     def nearest(self, rays, leaving_element, leaving, skipped):
-        """Per ray the nearest hit over the elements: `(which [m], hits)` with `hits[k] =
-        (rows or None, Hit over those rows)`."""
+        """Per ray the nearest hit over the elements: `(which [m], hits, counts)` with
+        `hits[k] = (rows or None, Hit over those rows)` and `counts[k]` the number of rays
+        whose nearest hit is on element k (`which == k`)."""
         m = len(rays)
         best = torch.full((m,), float("inf"), dtype=rays.dtype, device=rays.device)
         which = torch.full((m,), -1, dtype=torch.long, device=rays.device)
         hits = []
+        found = False  # some ray has a hit so far (a finite `best`)
+        span = None  # the box of the rays' origins (lo [3], hi [3])
         for k, element in enumerate(self.elements):
             rows = None
-            need = None if skipped is None or not bool(skipped[k].any()) else ~skipped[k]
+            need = None if skipped is None or not kernels.anyof(skipped[k]) else ~skipped[k]
             box = self.boxes[k]
-            if k and box is not None and bool(torch.isfinite(best).any()):
+            if k and box is not None and found:
                 # Rays whose nearest hit so far is nearer than the element's bounding box
-                # cannot hit it first: they are not tested against it.
+                # cannot hit it first: they are not tested against it. First for all at
+                # once: the box of their origins farther from it than the farthest hit so
+                # far (with a margin for the rounding of the rays' own distances).
                 lo, hi = box
+                if span is None:
+                    origin = rays.origin.detach()
+                    span = (origin.amin(0), origin.amax(0))
+                apart = torch.maximum(lo - span[1], span[0] - hi).clamp(min=0)
+                reach = float(best.max())
+                if float(kernels.dot(apart, apart)) > reach * reach * (1.0 + 1e-9):
+                    hits.append((None, None))
+                    continue
                 gap = torch.maximum(lo - rays.origin, rays.origin - hi).clamp_(min=0)
                 near = kernels.dot3(gap, gap) <= best * best
                 need = near if need is None else need & near
             if need is not None:
-                if not bool(need.any()):
+                if not kernels.anyof(need):
                     hits.append((None, None))
                     continue
-                if not bool(need.all()):
+                if not kernels.allof(need):
                     rows = need.nonzero().squeeze(1)
             sub = rays if rows is None else rays.select(rows)
-            left = torch.where(leaving_element == k, leaving, torch.full_like(leaving, -1))
-            hit = element.intersect(sub, left if rows is None else left.index_select(0, rows))
+            # The surface each ray leaves, where it leaves this element (None: no ray does).
+            here = leaving_element == k
+            left = None
+            if kernels.anyof(here):
+                left = torch.where(here, leaving, -1)
+                left = left if rows is None else left.index_select(0, rows)
+            hit = element.intersect(sub, left)
             t = hit.t.detach()
             if rows is not None:
                 t = torch.full((m,), float("inf"), dtype=t.dtype, device=t.device).index_put((rows,), t)
             closer = t < best
-            best, which = torch.where(closer, t, best), torch.where(closer, k, which)
+            if kernels.anyof(closer):
+                found = True
+                best, which = torch.where(closer, t, best), torch.where(closer, k, which)
             hits.append((rows, hit))
-        return which, hits
+        counts = [0 if hit is None else int(torch.count_nonzero(which == k)) for k, (_, hit) in enumerate(hits)]
+        return which, hits, counts
 
     def begin(self, rays, first):
         """The per-ray state of a chunk: `rays`, the rays `first ... first + len(rays) - 1`."""
@@ -460,34 +493,41 @@ class Tracer:
                 self.counts["lost"] += len(rays)
                 break
             rays = Rays(rays.origin, rays.direction, rays.wavelength, self.power, self.opl)
-            which, hits = self.nearest(rays, leaving_element, leaving, skipped)
-            hit = _gather(rays, which, hits)
+            m = len(rays)
+            which, hits, counts = self.nearest(rays, leaving_element, leaving, skipped)
+            hit = _gather(rays, which, hits, counts)
             if self.keeps is not None:
                 end = torch.where(hit.mask.unsqueeze(-1), hit.point, rays.origin + self.escape_length * rays.direction)
-                self.draw(torch.arange(len(rays), device=self.device), rays.origin, end)
+                self.draw(torch.arange(m, device=self.device), rays.origin, end)
             miss = ~hit.mask
-            self.totals["escaped"] = self.totals["escaped"] + self.power[miss].sum()
-            self.counts["escaped"] += int(miss.sum())
+            if kernels.anyof(miss):
+                self.totals["escaped"] = self.totals["escaped"] + self.power[miss].sum()
+                self.counts["escaped"] += int(torch.count_nonzero(miss))
             step = Bounce(self, rays, hit)
-            self.travel(step, hit.mask.nonzero().squeeze(1), torch.where(hit.mask, hit.t, torch.zeros_like(hit.t))[hit.mask])
+            if self.tracks_travel():
+                moved = hit.mask.nonzero().squeeze(1)
+                self.travel(step, moved, hit.t.index_select(0, moved))
             rays = Rays(rays.origin, rays.direction, rays.wavelength, self.power, self.opl)
             step.rays = rays
             for k, element in enumerate(self.elements):
-                rows = (which == k).nonzero().squeeze(1)
-                if rows.numel() == 0:
+                if counts[k] == 0:
                     continue
+                every = counts[k] == m
+                rows = torch.arange(m, device=self.device) if every else (which == k).nonzero().squeeze(1)
                 step.element = k
                 step.element_surface = element.surface
-                element_hit = hit if rows.numel() == len(rays) else hit.select(rows)
+                element_hit = hit if every else hit.select(rows)
                 self.note_residual(element.residual(element_hit.point, element_hit.index))
                 element.interact(step, rows, element_hit)
             alive = step.alive
-            live = alive.nonzero().squeeze(1)
-            if live.numel() == len(rays):  # nothing stopped: the arrays as they are
+            if kernels.allof(alive):  # nothing stopped: the arrays as they are
                 rays = Rays(step.origin, step.direction, rays.wavelength, self.power, self.opl)
                 leaving_element, leaving, skipped = which, step.leaving, step.skipped
                 self.medium = step.medium
                 continue
+            if not kernels.anyof(alive):  # every ray stopped: the chunk is done
+                break
+            live = alive.nonzero().squeeze(1)
             rays = Rays(step.origin.index_select(0, live), step.direction.index_select(0, live),
                         None if rays.wavelength is None else rays.wavelength.index_select(0, live),
                         self.power.index_select(0, live), None if self.opl is None else self.opl.index_select(0, live))
@@ -602,25 +642,24 @@ def _put(tensor, rows, values, name, bounce):
     return tensor.index_put_((rows,), values)
 
 
-def _gather(rays, which, hits):
-    """One hit record over all rays from the elements' own (`hits[k] = (rows, hit)`)."""
+def _gather(rays, which, hits, counts):
+    """One hit record over all rays from the elements' own (`hits[k] = (rows, hit)`;
+    `counts[k]`: the rays whose nearest hit is element k's)."""
     from .ray import Hit
 
+    winners = [k for k in range(len(hits)) if hits[k][1] is not None and counts[k]]
+    if len(winners) == 1 and hits[winners[0]][0] is None:
+        return hits[winners[0]][1]  # one element has every hit: its record is the answer (misses are misses there)
     m = len(rays)
     t = torch.full((m,), float("inf"), dtype=rays.dtype, device=rays.device)
     point, normal = rays.origin, torch.zeros_like(rays.origin)
     mask = torch.zeros(m, dtype=torch.bool, device=rays.device)
     front = torch.zeros_like(mask)
     index = torch.full((m,), -1, dtype=torch.long, device=rays.device)
-    winners = [k for k in range(len(hits)) if hits[k][1] is not None and bool((which == k).any())]
-    if len(winners) == 1 and hits[winners[0]][0] is None:
-        return hits[winners[0]][1]  # one element has every hit: its record is the answer (misses are misses there)
     for k, (rows, hit) in enumerate(hits):
-        if hit is None:
+        if hit is None or not counts[k]:
             continue
         win = (which == k).nonzero().squeeze(1)
-        if win.numel() == 0:
-            continue
         if rows is None:
             pick = win
         else:
@@ -646,7 +685,7 @@ def _index(material, wavelength):
 
 
 def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_length=None, chunk=CHUNK, memory=None,
-          progress=None, threads="auto"):
+          progress=None, threads="auto", span=None):
     """Follow the rays of `scene` (or the given `rays`) until they are absorbed, detected,
     leave the scene, or exceed `scene.max_bounces`.
 
@@ -680,6 +719,9 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
     to the detector, `huygens_plane`, and each is a secondary source of the
     Rayleigh-Sommerfeld sum over the pixels, `core.wave.huygens`). Mirrors add a phase of
     pi; Fresnel weights transmitted amplitudes by T (never a roulette).
+    `span`: `(start, stop)`, trace only the rays `start ... stop - 1` of the m in all (one
+    shard of the trace: ray ids, kept paths and powers as in the whole, `stats["rays"]` the
+    shard's count); `core.distributed.trace` gives each process one and sums the results.
     Returns a `TraceResult` (image `[H, W]` or None, paths or None, stats).
     """
     clock = time.perf_counter()
@@ -714,22 +756,23 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
             return out
     scene = scene.to(dtype, device)
     keep = _kept_rays(keep_paths, m0, device)
+    lo, hi = _span(span, m0)
     tracer = Tracer(scene, m0, wavelengths, keep, escape_length, dtype, device)
     emitted = torch.zeros((), dtype=dtype, device=device)
     bounces = 0
-    chunks = -(-m0 // chunk)
-    pool = _Threads(threads, min(chunk, m0), dtype)
+    chunks = -(-(hi - lo) // chunk)
+    pool = _Threads(threads, min(chunk, hi - lo), dtype)
     try:
         for k in range(chunks):
-            first = k * chunk
-            stop = min(first + chunk, m0)
+            first = lo + k * chunk
+            stop = min(first + chunk, hi)
             pool.before(k)
             rays_k = part(first, stop)
             emitted = emitted + rays_k.power.sum()
             tracer.begin(rays_k, first)
             bounces = max(bounces, tracer.run(rays_k, scene.max_bounces))
             if progress is not None:
-                progress(stop, m0)
+                progress(stop - lo, hi - lo)
     finally:
         pool.close()
     paths = None
@@ -743,7 +786,7 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
             paths = Paths(empty, empty, torch.zeros(0, dtype=dtype, device=device), torch.zeros(0, dtype=torch.long, device=device))
     totals = {k: float(v.detach()) for k, v in tracer.totals.items()}
     stats = {
-        "rays": m0,
+        "rays": hi - lo,
         "chunk": chunk,
         "threads": pool.chosen,
         "bounces": bounces,
@@ -802,6 +845,19 @@ def chunk_size(chunk, memory, dtype):
                          f"({per_ray} bytes each in {str(dtype).replace('torch.', '')}); give at least "
                          f"{MIN_CHUNK * per_ray:,} bytes")
     return min(chunk, fits)
+
+
+def _span(span, count):
+    """The rays `(start, stop)` of a trace's `span` (None: all `count`)."""
+    if span is None:
+        return 0, count
+    try:
+        start, stop = (int(v) for v in span)
+    except (TypeError, ValueError):
+        raise ValueError(f"span: expected (start, stop), two ray ids, got {span!r}") from None
+    if not 0 <= start <= stop <= count:
+        raise ValueError(f"span: expected 0 <= start <= stop <= {count} (the rays in all), got ({start}, {stop})")
+    return start, stop
 
 
 def _distinct(wavelength):

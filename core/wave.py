@@ -368,7 +368,8 @@ def _rs_block(q, a, n, opl, p, k, origin):
     return torch.complex(re @ a.real - im @ a.imag, re @ a.imag + im @ a.real)
 
 
-def huygens(points, amplitude, pixels, wavelength, normal, opl=None, unit="mm", chunk=None, memory=256 * 2 ** 20):
+def huygens(points, amplitude, pixels, wavelength, normal, opl=None, unit="mm", chunk=None, memory=256 * 2 ** 20,
+            origin=None):
     """The field at `pixels` of secondary sources at `points`, by the first Rayleigh-Sommerfeld
     integral summed over the sources:
 
@@ -399,6 +400,11 @@ def huygens(points, amplitude, pixels, wavelength, normal, opl=None, unit="mm", 
       phase is 6.3e6 rad, where float32's spacing is 0.5 rad (and r itself, near 1e6
       lambda, is off by up to 0.03 lambda = 0.2 rad); in float64 the spacing there is
       9e-10 rad. Only the reduced phase, in [0, 2 pi), is cast to a float32 working dtype.
+    - `origin` `[3]`: the point the distances are taken from (r from |p'|^2 + |q'|^2 - 2 p'.q'
+      with p' = P - origin, q' = Q - origin; see `_rs_block`), near the sources; default
+      their mean. A field summed in parts (sources split among processes, `core.distributed`)
+      equals the whole one to the rounding of the sum only where every part takes the same
+      origin: the rounding of r, k x 1e-16 |p'| (1e-9 rad at a metre), moves with it.
     """
     unit = _unit(unit)
     k = TWO_PI / _wavelength(wavelength, unit)
@@ -431,7 +437,12 @@ def huygens(points, amplitude, pixels, wavelength, normal, opl=None, unit="mm", 
     a = amplitude.to(_complex_dtype(real))
     grad = torch.is_grad_enabled() and any(t.requires_grad for t in (points, a, pixels, normal, opl))
     per_sources, per_pixels = huygens_blocks(s, pixels.shape[0], chunk, memory, grad)
-    origin = points.detach().double().mean(0)
+    if origin is None:
+        origin = points.detach().double().mean(0)
+    else:
+        origin = _tensor(origin, "origin", "a [3] tensor", like=points).detach().to(points.device, torch.float64)
+        if origin.shape != (3,):
+            raise shape_error("origin", "[3]", origin)
     if grad:
         return _Huygens.apply(points, a, normal, opl, pixels, (k, origin), per_sources, per_pixels)
     return _sum_blocks(points, a, normal, opl, pixels, (k, origin), per_sources, per_pixels)

@@ -2,6 +2,7 @@
 
   render  trace a scene in the core, build it in Blender and render it with Cycles
   trace   the same without Blender: detector image and summary
+  blend   write scenes as .blend files with their Cycles settings, unrendered (render farm jobs)
   scenes  list the built-in scenes
   bench   error against run time of the core's methods (no Blender needed)
   caustic design a glass slab whose light draws a target picture (no Blender needed)
@@ -93,10 +94,62 @@ def _trace_or_render(args):
         pipeline.run(args.scene, out=args.out, samples=getattr(args, "samples", None),
                      resolution=getattr(args, "resolution", None), draw_rays=getattr(args, "draw_rays", None),
                      render=args.command == "render", rays=args.rays, exit_on_interrupt=True, memory=args.memory,
-                     threads=args.threads)
+                     threads=args.threads, dtype=_dtype(args.dtype), blend_only=getattr(args, "blend_only", False),
+                     image_npy=args.image_npy)
     except (SceneFileError, ValueError) as error:  # pipeline.OutputError is a ValueError
         print(f"error: {error}", file=sys.stderr)
         return 1
+    return 0
+
+
+def _dtype(name):
+    """The torch dtype of a --dtype (None: the trace's default)."""
+    if name is None:
+        return None
+    import torch
+
+    return getattr(torch, name)
+
+
+def _blend(args):
+    """`blend SCENE...`: each scene's .blend (and detector.png, summary.json) in --out/NAME."""
+    import os
+
+    from core.scene_file import SceneFileError
+    from . import pipeline
+
+    names = [os.path.splitext(os.path.basename(pipeline.resolve_scene(s)))[0] for s in args.scenes]
+    if len(set(names)) != len(names):
+        print(f"error: SCENE: two scenes would write the same folder (names {', '.join(names)})", file=sys.stderr)
+        return 1
+    from core import distributed
+
+    joined = distributed.launched() and not distributed.active()  # (one process group for all the scenes)
+    if joined:
+        distributed.init()
+    try:
+        return _blend_each(args, names)
+    finally:
+        if joined:
+            distributed.close()
+
+
+def _blend_each(args, names):
+    import os
+
+    from core.scene_file import SceneFileError
+    from . import pipeline
+
+    for scene, name in zip(args.scenes, names):
+        try:
+            summary = pipeline.run(scene, out=os.path.join(args.out, name), samples=args.samples, resolution=args.resolution,
+                         draw_rays=args.draw_rays, render=True, rays=args.rays, exit_on_interrupt=True,
+                         memory=args.memory, threads=args.threads, dtype=_dtype(args.dtype), blend_only=True)
+        except (SceneFileError, ValueError) as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 1
+        if summary.get("stats") is None:  # another rank of a sharded run stopped: so do the others
+            return 1
     return 0
 
 
@@ -140,15 +193,29 @@ def _bytes(text):
 def parser():
     top = argparse.ArgumentParser(prog="python -m odak_blender", description="odak-blender: differentiable raytracing in PyTorch with Blender as its eye")
     commands = top.add_subparsers(dest="command", metavar="COMMAND")
-    for name in ("render", "trace"):
-        blurb = ("trace a scene in the core, build it in Blender and render it with Cycles (CPU)" if name == "render" else
-                 "trace a scene in the core only: the detector image and a summary, no Blender")
-        command = commands.add_parser(name, help=blurb, description=blurb + ". Writes " +
-                                      ("render.png, detector.png, scene.blend and summary.json" if name == "render" else
-                                       "detector.png and summary.json") + " into --out.")
-        command.add_argument("scene", nargs="?", default=None,
-                             help="a scene file (TOML, see SCENES.md) or a built-in scene's name (default: the built-in 'default')")
+    for name in ("render", "trace", "blend"):
+        blurb = {"render": "trace a scene in the core, build it in Blender and render it with Cycles (CPU)",
+                 "trace": "trace a scene in the core only: the detector image and a summary, no Blender",
+                 "blend": "trace scenes and save each as a .blend with its Cycles settings and camera, unrendered "
+                          "(jobs for a render farm such as Flamenco)"}[name]
+        command = commands.add_parser(name, help=blurb, description=blurb + ". Writes " + {
+            "render": "render.png, detector.png, scene.blend and summary.json into --out (with --blend-only no "
+                      "render.png)",
+            "trace": "detector.png and summary.json into --out",
+            "blend": "scene.blend, detector.png and summary.json into --out/NAME for each scene NAME"}[name] +
+            ". Under torchrun (several processes) the trace is sharded over them and only rank 0 writes.")
+        if name == "blend":
+            command.add_argument("scenes", nargs="+", metavar="SCENE",
+                                 help="scene files (TOML, see SCENES.md) or built-in scenes' names")
+        else:
+            command.add_argument("scene", nargs="?", default=None,
+                                 help="a scene file (TOML, see SCENES.md) or a built-in scene's name (default: the built-in 'default')")
         command.add_argument("--out", default="out", help="output folder (default: out)")
+        command.add_argument("--dtype", choices=("float32", "float64"), default=None,
+                             help="the trace's float type (default: float32, float64 for a coherent scene)")
+        if name != "blend":
+            command.add_argument("--image-npy", action="store_true", dest="image_npy",
+                                 help="also write detector.npy: the detector image [H, W] in W per pixel, float64")
         command.add_argument("--rays", type=_positive, default=None,
                              help="rays per source (an integer >= 1), overriding the scene file")
         command.add_argument("--threads", type=_threads, default="auto",
@@ -159,6 +226,10 @@ def parser():
                              help="working memory of the trace, such as 2GB or 500MB (default 2GB): any number of rays "
                                   "is streamed through the tracer in chunks that fit")
         if name == "render":
+            command.add_argument("--blend-only", action="store_true", dest="blend_only",
+                                 help="build the scene and save scene.blend with its Cycles settings and camera, "
+                                      "but render nothing (a render farm's job)")
+        if name in ("render", "blend"):
             command.add_argument("--samples", type=_positive, default=None,
                                  help="Cycles samples per pixel, an integer >= 1 (default: the scene's, else 32)")
             command.add_argument("--resolution", type=_resolution, default=None,
@@ -166,7 +237,7 @@ def parser():
             command.add_argument("--draw-rays", type=_non_negative, default=None, dest="draw_rays",
                                  help="how many emitted rays to draw with their paths, an integer >= 0 "
                                       "(default: the scene's, else 200; 0: none)")
-        command.set_defaults(run=_trace_or_render)
+        command.set_defaults(run=_blend if name == "blend" else _trace_or_render)
     scenes = commands.add_parser("scenes", help="list the built-in scenes", description="List the built-in scenes.")
     scenes.set_defaults(run=_scenes)
     bench = commands.add_parser("bench", help="print (and write as Markdown) error against run time for the core's methods",

@@ -21,7 +21,7 @@ from importlib import resources
 
 import torch
 
-from core import coherent
+from core import coherent, distributed
 from core.elements import D_LINE, Lens, paraxial
 from core.scene import trace
 from core.scene_file import load_scene
@@ -472,7 +472,8 @@ def _sigint_noted():
 
 
 def run(scene=None, out="out", samples=None, resolution=None, draw_rays=None, render=True, rays=None,
-        quiet=False, dtype=None, exit_on_interrupt=False, memory=MEMORY_BUDGET, threads="auto"):
+        quiet=False, dtype=None, exit_on_interrupt=False, memory=MEMORY_BUDGET, threads="auto", blend_only=False,
+        image_npy=False):
     """Trace (and render) a scene file or a built-in scene name; returns the summary dict.
 
     Writes into `out`: `detector.png` (if the scene has a detector), and when rendering
@@ -491,14 +492,100 @@ def run(scene=None, out="out", samples=None, resolution=None, draw_rays=None, re
     the earlier outputs as they were. Files get the user's normal mode (0o666 less the umask).
     A Ctrl-C (`Interrupts`) raises KeyboardInterrupt, during the render once Cycles returns;
     exit_on_interrupt=True (the command line) ends the process at once with status 130 instead.
+
+    `blend_only` (with `render`): build the Blender scene and save `scene.blend` with its Cycles
+    settings (samples, seed, resolution, the output `//render_####.png` beside the file) and its
+    camera, but render nothing (a job for a render farm: `blender -b scene.blend -f 1`).
+    `image_npy`: also write `detector.npy`, the detector image `[H, W]` (W per pixel, float64).
+
+    Sharded (launched by torchrun, several processes: `core.distributed`): every process
+    loads the scene and traces its share of the rays; rank 0 gets the whole trace, writes the
+    outputs and returns the summary, the other ranks write nothing and return their summary
+    `{scene, file, stats, rank}`. The process group is joined here where it was not already
+    (and left at the end).
     """
+    joined = distributed.launched() and not distributed.active()
+    if joined:
+        distributed.init()
+    try:
+        if distributed.active() and distributed.rank() != 0:
+            return _share(scene, draw_rays, render, rays, dtype, memory, threads)
+        gate = _Gate()
+        try:
+            return _run(scene, out, samples, resolution, draw_rays, render, rays, quiet, dtype, exit_on_interrupt,
+                        memory, threads, blend_only, image_npy, gate)
+        except BaseException:
+            gate.close()
+            raise
+    finally:
+        if joined:
+            distributed.close()
+
+
+class _Gate:
+    """Rank 0's word to the other ranks of a sharded `run` before the trace: go (its checks
+    passed: `open()`), or stop (it failed before the trace: `close()`), so that they do not
+    trace for nothing and wait on it; nothing without a process group."""
+
+    def __init__(self):
+        self.done = not distributed.active()
+
+    def open(self):
+        if not self.done:
+            self.done = True
+            if not distributed.agree(True):
+                raise ValueError("another process of the sharded run failed before the trace (its error is above)")
+
+    def close(self):
+        if not self.done:
+            self.done = True
+            distributed.agree(False)
+
+
+def _share(scene, draw_rays, render, rays, dtype, memory, threads):
+    """A rank other than 0 of a sharded `run`: the same scene and its share of the trace, no output."""
+    path = resolve_scene(scene)
+    try:
+        scene_obj = _load(path, rays)
+        keep = scene_obj.render.get("draw_rays", 200) if draw_rays is None else draw_rays
+        if render and scene_obj.camera is None:
+            raise ValueError(f"{path}: [camera]: missing; a scene needs a camera to render (or use `trace`)")
+    except BaseException:
+        distributed.agree(False)
+        raise
+    if not distributed.agree(True):  # rank 0 stopped before the trace (and says why)
+        return {"scene": scene_obj.name, "file": path, "stats": None, "rank": distributed.rank()}
+    with torch.no_grad():
+        result = distributed.trace(scene_obj, keep_paths=scene_obj.drawn_rays(keep) if render and keep else 0,
+                                   dtype=dtype, memory=memory, threads=threads)
+    return {"scene": scene_obj.name, "file": path, "stats": result.stats, "rank": distributed.rank()}
+
+
+def _load(path, rays):
+    """The scene of file `path`, with `rays` rays per source where given."""
+    scene_obj = load_scene(path)
+    if rays is not None:
+        for source in scene_obj.sources:
+            try:
+                source.set_count(int(rays))
+            except ValueError as error:
+                raise ValueError(f"--rays: {str(error).split(': ', 1)[-1]}") from None
+    return scene_obj
+
+
+def _run(scene, out, samples, resolution, draw_rays, render, rays, quiet, dtype, exit_on_interrupt, memory, threads,
+         blend_only=False, image_npy=False, gate=None):
+    if blend_only and not render:
+        raise ValueError("blend_only: a .blend file is written by `render` (render=True), not by `trace`")
     names = ("detector.png", "render.png", "scene.blend", "summary.json") if render else ("detector.png", "summary.json")
+    if image_npy:
+        names += ("detector.npy",)
     outputs = OutputSet(out, names)
     try:
         outputs.open()
         with Interrupts(outputs, exit_now=exit_on_interrupt) as interrupts:
             summary, written = _stages(outputs, scene, samples, resolution, draw_rays, render, rays, quiet, dtype,
-                                       interrupts, memory, threads)
+                                       interrupts, memory, threads, blend_only, image_npy, gate)
             interrupts.check()
             with _sigint_noted():
                 outputs.commit(written)
@@ -513,19 +600,13 @@ def run(scene=None, out="out", samples=None, resolution=None, draw_rays=None, re
 
 
 def _stages(outputs, scene, samples, resolution, draw_rays, render, rays, quiet, dtype, interrupts, memory=None,
-            threads="auto"):
+            threads="auto", blend_only=False, image_npy=False, gate=None):
     """The work of `run`, every file written into the run's temporary folder. Returns the summary
     and the names of the files written."""
     log = []
     path = resolve_scene(scene)
     with Stage("load", log, quiet) as stage:
-        scene_obj = load_scene(path)
-        if rays is not None:
-            for source in scene_obj.sources:
-                try:
-                    source.set_count(int(rays))
-                except ValueError as error:
-                    raise ValueError(f"--rays: {str(error).split(': ', 1)[-1]}") from None
+        scene_obj = _load(path, rays)
         stage.figure = f"{len(scene_obj.sources)} source(s), {len(scene_obj.elements)} element(s) from {path}"
     if any(isinstance(e, Lens) for e in scene_obj.elements):
         with Stage("lenses", log, quiet) as stage:
@@ -543,12 +624,15 @@ def _stages(outputs, scene, samples, resolution, draw_rays, render, rays, quiet,
         if width * height > MAX_RENDER_PIXELS:
             raise ValueError(f"{'--resolution' if resolution else 'camera.resolution'}: {width}x{height} is "
                              f"{width * height:,} pixels; the limit is {MAX_RENDER_PIXELS:,} ({MAX_RENDER_SIDE}x{MAX_RENDER_SIDE})")
+    if gate is not None:
+        gate.open()  # a sharded run: the other ranks trace from here
     with Stage("trace", log, quiet) as stage:
         with torch.no_grad():
-            result = trace(scene_obj, keep_paths=scene_obj.drawn_rays(keep) if render and keep else 0, dtype=dtype,
-                           memory=memory, progress=stage.advance, threads=threads)
+            result = distributed.trace(scene_obj, keep_paths=scene_obj.drawn_rays(keep) if render and keep else 0,
+                                       dtype=dtype, memory=memory, progress=stage.advance, threads=threads)
         s = result.stats
-        stage.figure = (f"{s['rays']:,} rays; max |hit - surface| {s['max_surface_residual']:.2e}; "
+        shared = f" over {s['processes']} processes" if "processes" in s else ""
+        stage.figure = (f"{s['rays']:,} rays{shared}; max |hit - surface| {s['max_surface_residual']:.2e}; "
                         f"power emitted {s['emitted_power']:.6g} = detected {s['detected_power']:.6g} + absorbed "
                         f"{s['absorbed_power']:.6g} + escaped {s['escaped_power']:.6g} + lost {s['lost_power']:.6g} "
                         f"(balance error {s['power_balance_error']:.1e})")
@@ -566,6 +650,12 @@ def _stages(outputs, scene, samples, resolution, draw_rays, render, rays, quiet,
             picture, scale, shown = colors.detector_picture(result, scene_obj.sources, settings.get("detector_image", "color"))
             save_image(outputs.path("detector.png"), picture, cmin=0.0, cmax=1.0)
             written["detector"] = "detector.png"
+            if image_npy:
+                import numpy
+
+                with open(outputs.path("detector.npy"), "wb") as stream:
+                    numpy.save(stream, image.detach().to("cpu", torch.float64).numpy())
+                written["detector_npy"] = "detector.npy"
             stage.figure = (f"{image.shape[1]}x{image.shape[0]} px, total {float(image.sum()):.6g} W, peak {peak:.3g} W/px; "
                             + (f"coloured by wavelength ({', '.join(f'{w:g}' for w in shown['wavelengths_nm'])} nm)"
                                if shown["mode"] == "color" else "grey (intensity)") + f", full scale {scale:.3g} W/px")
@@ -590,10 +680,18 @@ def _stages(outputs, scene, samples, resolution, draw_rays, render, rays, quiet,
             distance = build.drawn_figure(drawn)
             if distance:
                 stage.figure += f"; {distance} (drawn triangles from the true surfaces)"
-        with Stage("render", log, quiet) as stage:
-            blender.render(outputs.path("render.png"), samples=samples, seed=settings.get("seed", 0))
-            written["render"] = "render.png"
-            stage.figure = f"Cycles, {samples} samples, {build.render_size()} px"
+        if blend_only:  # the render farm's job: the settings that `render` would use, saved, and no render
+            with Stage("cycles", log, quiet) as stage:
+                made = blender.configure_cycles(None, samples=samples, seed=settings.get("seed", 0))
+                made.render.filepath = "//render_####"  # frame 1: render_0001.png beside the .blend
+                made.render.use_file_extension = True
+                made.render.image_settings.file_format = "PNG"
+                stage.figure = f"Cycles, {samples} samples, {build.render_size()} px, to //render_####.png (not rendered)"
+        else:
+            with Stage("render", log, quiet) as stage:
+                blender.render(outputs.path("render.png"), samples=samples, seed=settings.get("seed", 0))
+                written["render"] = "render.png"
+                stage.figure = f"Cycles, {samples} samples, {build.render_size()} px"
         interrupts.check()  # a Ctrl-C during the render (which Blender reports and drops)
         with Stage("save", log, quiet) as stage:
             blender.save_blend(outputs.path("scene.blend"))

@@ -477,8 +477,8 @@ def test_planar_mesh_arguments():
     c = raytracing.planar_mesh(size=[1.0, 1.0], number_of_meshes=[3, 2], heights=heights)
     assert c.heights is heights and heights.requires_grad and c.get_triangles().dtype == torch.float64
     assert torch.allclose(c.get_vertices()[:, 2], heights.reshape(-1))
-    with pytest.raises(ValueError, match="heights"):
-        raytracing.planar_mesh(number_of_meshes=[3, 2], heights=torch.zeros(3, 2, 1))
+    with pytest.raises(ValueError, match="heights"):  # neither [4, 3, 1] nor Odak's [3, 2, 1] (grid points)
+        raytracing.planar_mesh(number_of_meshes=[3, 2], heights=torch.zeros(5, 2, 1))
     with pytest.raises(ValueError, match="number_of_meshes"):
         raytracing.planar_mesh(number_of_meshes=[3.5, 2])
     with pytest.raises(ValueError, match="size"):

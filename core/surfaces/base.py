@@ -75,12 +75,17 @@ class Surface:
         return out
 
 
-def make_hit(rays, t, mask, normal, index=None):
+def make_hit(rays, t, mask, normal, index=None, point=None):
     """A `Hit` from per-ray `t`, `mask` and `normal` `[m, 3]`: misses get t = inf, their
-    start point as point (no inf in later arithmetic) and index -1."""
-    t = torch.where(mask, t, torch.full_like(t, float("inf")))
-    point = rays.at(torch.where(mask, t, torch.zeros_like(t)))
+    start point as point (no inf in later arithmetic) and index -1. `point`: the hit
+    points where the caller has them, `rays.at(t)` with t = 0 for the misses."""
     front = kernels.dot3(rays.direction, normal) < 0
+    if kernels.allof(mask):  # every ray hits: nothing to mask
+        index = torch.zeros_like(mask, dtype=torch.long) if index is None else index
+        return Hit(t, rays.at(t) if point is None else point, normal, mask, front, index)
+    if point is None:
+        point = rays.at(torch.where(mask, t, torch.zeros_like(t)))
+    t = torch.where(mask, t, torch.full_like(t, float("inf")))
     index = torch.zeros_like(mask, dtype=torch.long) if index is None else index
     return Hit(t, point, normal, mask, front & mask, torch.where(mask, index, torch.full_like(index, -1)))
 

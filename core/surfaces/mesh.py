@@ -89,6 +89,13 @@ class Mesh(Surface):
         self.backend = backend
         self._accel = {}
 
+    def __getstate__(self):
+        """Pickled without the acceleration structures (an Embree scene is not data to ship,
+        and the keys are the tensors' ids): they are rebuilt on first use where it lands."""
+        state = dict(self.__dict__)
+        state["_accel"] = {}
+        return state
+
     @classmethod
     def from_triangles(cls, triangles, backend="auto"):
         """A mesh from a triangle soup `[T, 3, 3]`."""

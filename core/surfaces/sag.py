@@ -64,6 +64,7 @@ class Sag(Surface):
         # The radius as given (a tensor that may require grad, or a float64 number): the
         # curvature is recomputed from it on every use, so each trace builds its own graph.
         self.radius_of_curvature = radius.reshape(()) if isinstance(radius, torch.Tensor) else torch.tensor(float(radius), dtype=like.dtype, device=like.device)
+        self._curvature = None  # (key, c): see `curvature`
         self.conic = _checks.as_tensor(conic, "conic", like=like).reshape(())
         self.aspheric = _checks.as_tensor(list(aspheric) if not isinstance(aspheric, torch.Tensor) else aspheric,
                                           "aspheric", like=like).reshape(-1)
@@ -83,8 +84,16 @@ class Sag(Surface):
     # ----------------------------------------------------------------- the shape
     @property
     def curvature(self):
-        """c = 1 / radius (0 for flat), recomputed from the radius each time (differentiable)."""
-        return curvature_of(self.radius_of_curvature, self.position)
+        """c = 1 / radius (0 for flat), recomputed from the radius each time it requires grad
+        (differentiable: each trace builds its own graph); from a radius without gradient,
+        kept while its value, dtype and device stay (a trace reads it many times)."""
+        radius = self.radius_of_curvature
+        if radius.requires_grad:
+            return curvature_of(radius, self.position)
+        key = (float(radius), self.position.dtype, self.position.device)
+        if self._curvature is None or self._curvature[0] != key:
+            self._curvature = (key, curvature_of(radius, self.position))
+        return self._curvature[1]
 
     @property
     def radius(self):
@@ -236,11 +245,12 @@ class Sag(Surface):
         """Unit normals `[m, 3]` in the vertex frame at local points on the surface, pointing to -z."""
         return torch.stack(self.normal_columns(*kernels.columns(p)), -1)
 
-    def normal_columns(self, x, y, z):
-        """`local_normal` on columns: three `[m]` tensors in, three out."""
+    def normal_columns(self, x, y, z, ckz=None):
+        """`local_normal` on columns: three `[m]` tensors in, three out (`ckz`: c (1 + k) z,
+        where the caller has it)."""
         if not self.aspheric_terms:  # the conic's gradient (c x, c y, c (1 + k) z - 1), of length sqrt(1 - k c^2 r^2)
             c, k = self.curvature, self.conic
-            n = (c * x, c * y, c * (1.0 + k) * z - 1.0)
+            n = (c * x, c * y, (c * (1.0 + k) * z if ckz is None else ckz) - 1.0)
             if float(k.detach()) == 0 and not k.requires_grad:  # (the length's derivative in k is not 0 at k = 0)
                 return n
             r2 = torch.addcmul(x * x, y, y)
