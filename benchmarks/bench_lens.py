@@ -56,6 +56,7 @@ from core.elements import Lens, paraxial  # noqa: E402
 from core.ray import Rays  # noqa: E402
 from core.scene import Scene  # noqa: E402
 from core.tracer import CHUNK, trace  # noqa: E402
+from peer import Peer  # noqa: E402  (benchmarks/, the script's folder)
 
 # Lens() reads float(...) of its sag at the rim from a radius that may require grad.
 warnings.filterwarnings("ignore", message="Converting a tensor with requires_grad=True to a scalar")
@@ -213,37 +214,13 @@ for line in sys.stdin:
 '''
 
 
-class Optiland:
+class Optiland(Peer):
     """optiland in its own interpreter, waiting for orders on stdin."""
 
     def __init__(self, python, workdir, grid_path, bfl):
-        self.script = os.path.join(workdir, "optiland_child.py")
-        with open(self.script, "w") as handle:
-            handle.write(OPTILAND_CHILD)
-        self.log = open(os.path.join(workdir, "optiland_child.log"), "w+")
-        self.proc = subprocess.Popen([python, "-W", "ignore", self.script], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, stderr=self.log, text=True, bufsize=1)
-        cfg = dict(grid=grid_path, radii=list(RADII), thickness=list(THICKNESS), glass=list(GLASS), bfl=bfl,
-                   diameter=DIAMETER, wavelength_um=WAVELENGTH / 1000)
-        self.info = self.ask(cfg)
-
-    def ask(self, order):
-        self.proc.stdin.write(json.dumps(order) + "\n")
-        self.proc.stdin.flush()
-        line = self.proc.stdout.readline()
-        if not line:
-            self.log.seek(0)
-            raise RuntimeError("the optiland subprocess ended:\n" + self.log.read()[-3000:])
-        return json.loads(line)
-
-    def close(self):
-        try:
-            self.proc.stdin.write(json.dumps({"do": "quit"}) + "\n")
-            self.proc.stdin.flush()
-            self.proc.wait(timeout=30)
-        except (BrokenPipeError, subprocess.TimeoutExpired):
-            self.proc.kill()
-        self.log.close()
+        super().__init__("optiland", python, OPTILAND_CHILD, workdir,
+                         dict(grid=grid_path, radii=list(RADII), thickness=list(THICKNESS), glass=list(GLASS), bfl=bfl,
+                              diameter=DIAMETER, wavelength_um=WAVELENGTH / 1000))
 
 
 # --------------------------------------------------------------------------- timing

@@ -39,7 +39,6 @@ import argparse
 import json
 import math
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -67,6 +66,7 @@ from core import Mesh, Rays  # noqa: E402
 from core.accel import embree_available  # noqa: E402
 from core.geometry import icosphere  # noqa: E402
 from bench_mesh import render_scene  # noqa: E402
+from peer import Peer  # noqa: E402  (benchmarks/, the script's folder)
 
 REST = 0.2  # seconds between cases: worker threads of the case before stop spinning
 
@@ -170,35 +170,11 @@ for line in sys.stdin:
 '''
 
 
-class Mitsuba:
+class Mitsuba(Peer):
     """Mitsuba in its own interpreter, waiting for orders on stdin."""
 
     def __init__(self, python, workdir, threads):
-        self.script = os.path.join(workdir, "mitsuba_child.py")
-        with open(self.script, "w") as handle:
-            handle.write(MITSUBA_CHILD)
-        self.log = open(os.path.join(workdir, "mitsuba_child.log"), "w+")
-        self.proc = subprocess.Popen([python, "-W", "ignore", self.script], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, stderr=self.log, text=True, bufsize=1)
-        self.info = self.ask(dict(threads=threads))
-
-    def ask(self, order):
-        self.proc.stdin.write(json.dumps(order) + "\n")
-        self.proc.stdin.flush()
-        line = self.proc.stdout.readline()
-        if not line:
-            self.log.seek(0)
-            raise RuntimeError("the Mitsuba subprocess ended:\n" + self.log.read()[-3000:])
-        return json.loads(line)
-
-    def close(self):
-        try:
-            self.proc.stdin.write(json.dumps({"do": "quit"}) + "\n")
-            self.proc.stdin.flush()
-            self.proc.wait(timeout=30)
-        except (BrokenPipeError, subprocess.TimeoutExpired):
-            self.proc.kill()
-        self.log.close()
+        super().__init__("Mitsuba", python, MITSUBA_CHILD, workdir, dict(threads=threads))
 
 
 def icosphere_case(n):

@@ -26,7 +26,6 @@ import argparse
 import json
 import math
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -38,6 +37,7 @@ import torch  # noqa: E402
 
 from core import raytracing as rt  # noqa: E402
 from core import tools  # noqa: E402
+from peer import Peer  # noqa: E402  (benchmarks/, the script's folder)
 
 REST = 0.3  # s between timed cases: let the other process's worker threads go idle
 
@@ -92,35 +92,11 @@ for line in sys.stdin:
 '''
 
 
-class Odak:
+class Odak(Peer):
     """odak 0.2.7 in its own interpreter, waiting for orders on stdin."""
 
     def __init__(self, python, workdir, threads):
-        self.script = os.path.join(workdir, "odak_child.py")
-        with open(self.script, "w") as handle:
-            handle.write(ODAK_CHILD)
-        self.log = open(os.path.join(workdir, "odak_child.log"), "w+")
-        self.proc = subprocess.Popen([python, "-W", "ignore", self.script], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     stderr=self.log, text=True, bufsize=1, cwd=workdir)
-        self.info = self.ask(dict(threads=threads))
-
-    def ask(self, order):
-        self.proc.stdin.write(json.dumps(order) + "\n")
-        self.proc.stdin.flush()
-        line = self.proc.stdout.readline()
-        if not line:
-            self.log.seek(0)
-            raise RuntimeError("the odak subprocess ended:\n" + self.log.read()[-3000:])
-        return json.loads(line)
-
-    def close(self):
-        try:
-            self.proc.stdin.write(json.dumps({"do": "quit"}) + "\n")
-            self.proc.stdin.flush()
-            self.proc.wait(timeout=30)
-        except (BrokenPipeError, subprocess.TimeoutExpired):
-            self.proc.kill()
-        self.log.close()
+        super().__init__("odak", python, ODAK_CHILD, workdir, dict(threads=threads), cwd=workdir)
 
 
 def mirror_case(grid, squares):
