@@ -268,12 +268,16 @@ class Tracer:
         grow = self.spread.index_select(0, ids).sqrt() * self.length.index_select(0, rows)
         return (self.area.index_select(0, ids).sqrt() + grow) ** 2
 
-    def amplitude(self, rows, power, direction, normal):
+    def amplitude(self, rows, power, direction, normal, binned=False):
         """The field of `rows` times the area their tubes cover on a plane of unit `normal`:
         sqrt(power x tube area) / |cos theta| (a tube of cross-section A carrying power p has
-        the amplitude sqrt(p / A) and covers A / |cos theta| of the plane)."""
+        the amplitude sqrt(p / A) and covers A / |cos theta| of the plane: a Huygens
+        sample). `binned`: sqrt(p A / |cos theta|) instead, what a detector pixel adds up
+        (N rays of a beam on a pixel of area N A / cos sum to the power N p it receives,
+        as incoherent binning gives)."""
         cos = kernels.dot3(direction, normal.to(direction.dtype)).abs().clamp(min=1e-12)
-        return (power * self.tube_area(rows)).clamp(min=0).sqrt() / cos
+        carried = (power * self.tube_area(rows)).clamp(min=0)
+        return (carried / cos).sqrt() if binned else carried.sqrt() / cos
 
     def capture(self, rows, points, bounce):
         """Keep the rays of `rows` crossing the Huygens plane at `points` as secondary sources."""
@@ -340,10 +344,7 @@ class Tracer:
             self.image = self.image + detector.splat(points, power, group, groups)
             return
         direction = bounce.direction.index_select(0, rows)
-        # sqrt(p A / cos): a beam's rays, N to a pixel covering it (N A / cos = the pixel's
-        # area), then add up to the power N p the pixel receives, as incoherent binning
-        cos = kernels.dot3(direction, detector.normal.to(direction.dtype)).abs().clamp(min=1e-12)
-        amplitude = (power * self.tube_area(rows) / cos).clamp(min=0).sqrt()
+        amplitude = self.amplitude(rows, power, direction, detector.normal, binned=True)
         k = 2.0 * math.pi / self.wavelength_of_rows(rows)
         self.field = self.field + detector.splat_field(points, direction, amplitude, self.opl.index_select(0, rows), k,
                                                        group, groups)
