@@ -67,7 +67,8 @@ class Detector(Surface):
         # where every t is beyond the largest such rounding, no ray's own need be formed.
         tolerance = kernels.SELF_HIT_ULPS * kernels.eps(rays.origin)
         far, span = t.detach(), rel.detach()
-        if not (span.numel() and float(far.min()) > tolerance * max(float(span.max()), -float(span.min()))):
+        if not (kernels.host_reads() and span.numel()
+                and float(far.min()) > tolerance * max(float(span.max()), -float(span.min()))):
             ok = ok & (t > tolerance * kernels.inf_norm(rel))
         if not kernels.allof(ok):
             t = torch.where(ok, t, 0.0)

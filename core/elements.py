@@ -61,6 +61,9 @@ class Element:
     def register(self, media):
         self.interaction.register(media)
 
+    def prepare(self, device):
+        """Make, before the bounces, what the element's tracing needs on `device` (nothing here)."""
+
     def materials(self):
         """The materials the element's rays may travel in (its glass, if it refracts)."""
         return [] if self.material is None else [self.material]
@@ -266,7 +269,7 @@ class Lens(Element):
         """The vertices' z in the lens frame (floats)."""
         out = [0.0]
         for t in self.thickness:
-            out.append(out[-1] + float(t.detach()))
+            out.append(out[-1] + kernels.host_float(t))
         return out
 
     @property
@@ -274,10 +277,12 @@ class Lens(Element):
         """The edge cylinder at the diameter, from the lowest to the highest rim (rebuilt when
         a radius, conic or thickness changes)."""
         R = self.diameter / 2
-        rim = [vz + float(s.sag(torch.tensor(R * R, dtype=self.position.dtype, device=self.position.device))[0].detach())
-               for vz, s in zip(self.vertex_z, self.lens_surfaces)]
-        key = tuple(rim)
+        # (the key from the parameters' host copies, `kernels.host_value`: read once per change)
+        key = tuple(self.vertex_z) + tuple((kernels.host_float(s.radius_of_curvature), kernels.host_float(s.conic),
+                                            tuple(kernels.host_value(s.aspheric))) for s in self.lens_surfaces)
         if self._edge is None or self._edge[0] != key:
+            rim = [vz + float(s.sag(torch.tensor(R * R, dtype=self.position.dtype, device=self.position.device))[0].detach())
+                   for vz, s in zip(self.vertex_z, self.lens_surfaces)]
             self._edge = (key, Cylinder(R, min(rim), max(rim), self.position.detach(), self.axis.detach(), self.up))
         return self._edge[1]
 
@@ -309,6 +314,11 @@ class Lens(Element):
     # ---------------------------------------------------------------- the interface
     def register(self, media):
         self.media = [0] + [media.add(g) for g in self.glasses] + [0]
+
+    def prepare(self, device):
+        """The media ids as a tensor on `device` (`_interact_masked`), made before the bounces:
+        a tensor made from host data inside a bounce would wait for the device."""
+        self._media_tensor = torch.tensor(self.media, device=device)
 
     def materials(self):
         return list(self.glasses)
@@ -510,6 +520,10 @@ class Lens(Element):
         first surface then go on through the others here, in order, while each next hit
         lies inside the aperture and no reflection turns them (see `_onward`)."""
         N = len(self.lens_surfaces)
+        tracer = bounce.tracer
+        if tracer.active is not None:
+            self._interact_masked(bounce, rows, hit)
+            return
         edge = hit.index == N
         if kernels.anyof(edge):
             bounce.stop(rows[edge], "absorbed")
@@ -539,6 +553,25 @@ class Lens(Element):
         bounce.set(rows, direction=direction, medium=medium, leaving=j)
         if onward:
             self._onward(bounce, rows[go], hit.point[go], direction[go])
+
+    def _interact_masked(self, bounce, rows, hit):
+        """`interact` in the masked loop (`rows` all the rays, `bounce.tracer.active` those
+        on this lens): edge hits absorbed, surface hits refracted into the medium on the
+        other side, each bounce one surface (no sequential run through the lens, whose
+        hand-backs would compact the rays)."""
+        tracer = bounce.tracer
+        active = tracer.active
+        j = torch.where(active, hit.index, 0)  # (another element's index may be beyond this lens's)
+        edge = j == len(self.lens_surfaces)
+        tracer.active = active & edge
+        bounce.stop(rows, "absorbed")
+        tracer.active = active & ~edge
+        j = torch.where(edge, 0, j)
+        media = self._media_tensor
+        into = torch.where(hit.front, media[j + 1], media[j])
+        direction, reflected = refract_rows(bounce, rows, hit.normal, bounce.index(rows), bounce.index(rows, into))
+        bounce.set(rows, direction=direction, medium=torch.where(reflected, bounce.medium, into), leaving=j)
+        tracer.active = active
 
     def _onward(self, bounce, rows, point, direction, refract_first=False, local=None):
         """Sequential tracing from surface 0 (rays just refracted forward into gap 1, their

@@ -16,11 +16,11 @@ def orthonormal_frame(normal, up=None):
     n = kernels.normalize(normal)
     if up is None:
         up = torch.tensor([0.0, 1.0, 0.0], dtype=n.dtype, device=n.device)
-        if abs(float(kernels.dot(up, n))) > 0.99:
+        if abs(float(kernels.dot(up, n).detach())) > 0.99:
             up = torch.tensor([0.0, 0.0, 1.0], dtype=n.dtype, device=n.device) if abs(float(n[2])) < 0.99 else torch.tensor([1.0, 0.0, 0.0], dtype=n.dtype, device=n.device)
     up = up.to(n.dtype)
     right = torch.linalg.cross(up, n)
-    if float(kernels.safe_norm(right)) == 0:
+    if float(kernels.safe_norm(right).detach()) == 0:
         raise ValueError("up: expected a direction not parallel to the normal")
     right = kernels.normalize(right)
     return right, torch.linalg.cross(n, right), n

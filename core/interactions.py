@@ -36,7 +36,7 @@ def fresnel_choice(tracer, tir, cos_i, cos_t, n1, n2, rows=None):
     transmitted ray of `rows` (the tracer's rows of these rays) keeps the fraction T = 1 - R
     of its power, and the reflected R goes to the `reflected` account, not followed (the
     expected transmitted power, without the roulette's noise; ghost light is left out)."""
-    tracer.counts["tir"] += tir.sum()
+    tracer.count("tir", tir)
     if not tracer.fresnel:
         return tir
     R, _, _, _ = kernels.fresnel(cos_i, cos_t, torch.as_tensor(n1), torch.as_tensor(n2))
@@ -45,11 +45,13 @@ def fresnel_choice(tracer, tir, cos_i, cos_t, n1, n2, rows=None):
             raise ValueError("rows: fresnel_mode 'weight' needs the rows whose power it weighs")
         power = tracer.power.index_select(0, rows)
         kept = torch.where(tir, power, power * (1.0 - R))
+        if tracer.active is not None:
+            kept = torch.where(tracer.active, kept, power)
         tracer.totals["reflected"] = tracer.totals["reflected"] + (power - kept).sum()
         tracer.power = tracer.power.index_put((rows,), kept)
         return tir
     reflected = tir | (tracer.uniform(tir.numel(), R) < R.detach())
-    tracer.counts["fresnel_reflected"] += (reflected & ~tir).sum()
+    tracer.count("fresnel_reflected", reflected & ~tir)
     return reflected
 
 
@@ -93,7 +95,7 @@ class Refract(Interaction):
                    leaving=hit.index)
         if bounce.element_surface.convex:
             # A ray that leaves a convex solid outward never meets it again on this segment.
-            bounce.skip(rows[~hit.front & ~reflected])
+            bounce.skip(rows, ~hit.front & ~reflected)
 
 
 class Reflect(Interaction):
@@ -191,7 +193,11 @@ class Focus(Interaction):
         self.focal_length, self.center, self.normal = focal_length, center, normal
 
     def on(self, surface):
-        return Focus(self.focal_length, surface.point, surface.normal)
+        # (f as a tensor beside the surface's: made here, once, not in each bounce)
+        f = self.focal_length
+        if not (isinstance(f, torch.Tensor) and f.dtype == surface.point.dtype and f.device == surface.point.device):
+            f = torch.as_tensor(f, dtype=surface.point.dtype, device=surface.point.device)
+        return Focus(f, surface.point, surface.normal)
 
     def bend(self, points, directions):
         """`ideal_lens_bend` at this lens: `(directions [k, 3], delta_opl [k])`."""

@@ -7,6 +7,8 @@ is replaced by a safe value *before* the operation, so that masked-out rays put 
 NaN into the gradients of the others (a `torch.where` after the fact does not stop a
 NaN in the backward pass).
 """
+import weakref
+
 import torch
 
 # A hit closer to the ray's start than this many units in the last place of the
@@ -23,15 +25,70 @@ def dot(a, b):
     return (a * b).sum(-1)
 
 
+# Whether the host may read the device's values (see `no_host_reads`). The tests of
+# `anyof` and `allof` only choose shortcuts: with reads off they give the answer that
+# takes the general path (some ray may hit, not every ray does), which is always right.
+_READS = True
+
+
+class no_host_reads:
+    """`with no_host_reads():` the code inside never waits for the device to choose a
+    path: `anyof` answers True and `allof` False without reading the mask, and
+    `host_reads()` is False for the callers that pick a shortcut from other values
+    (the masked trace loop on CUDA, `core.tracer`)."""
+
+    def __enter__(self):
+        global _READS
+        self.before, _READS = _READS, False
+        return self
+
+    def __exit__(self, *exc):
+        global _READS
+        _READS = self.before
+
+
+def host_reads():
+    """False inside `no_host_reads`: take the general path rather than read a tensor."""
+    return _READS
+
+
 def anyof(mask):
     """`bool(mask.any())` for a bool tensor, read as bytes: torch reduces a bool tensor
-    element by element, a uint8 one with vector instructions (about 20x faster on a chunk)."""
-    return bool(mask.view(torch.uint8).any())
+    element by element, a uint8 one with vector instructions (about 20x faster on a chunk).
+    True without reading inside `no_host_reads`."""
+    return bool(mask.view(torch.uint8).any()) if _READS else True
 
 
 def allof(mask):
-    """`bool(mask.all())` for a bool tensor, read as bytes (see `anyof`)."""
-    return bool(mask.view(torch.uint8).all())
+    """`bool(mask.all())` for a bool tensor, read as bytes (see `anyof`); False without
+    reading inside `no_host_reads`."""
+    return bool(mask.view(torch.uint8).all()) if _READS else False
+
+
+_HOST = {}
+
+
+def host_value(value):
+    """`value.tolist()` of a tensor (a float for one element), read from the device once
+    per tensor and version (an in-place change bumps it): what a surface needs on the host
+    to choose a formula (is the conic 0?) costs one read per trace, not one per bounce."""
+    entry = _HOST.get(id(value))
+    if entry is not None and entry[0]() is value and entry[1] == value._version:
+        return entry[2]
+    out = value.detach().tolist()
+    if len(_HOST) > 4096:  # (dead tensors' entries)
+        for key in [k for k, e in _HOST.items() if e[0]() is None]:
+            del _HOST[key]
+    _HOST[id(value)] = (weakref.ref(value), value._version, out)
+    return out
+
+
+def host_float(value):
+    """`float(value)` of a number or a one-element tensor, by `host_value`."""
+    if not isinstance(value, torch.Tensor):
+        return float(value)
+    out = host_value(value)
+    return float(out if not isinstance(out, list) else out[0] if len(out) == 1 else value)
 
 
 def pick_rows(tensor, rows):
@@ -322,7 +379,7 @@ def conic_roots(origin, direction, c, k, far=True):
     """
     x, y, z = columns(origin)
     L, M, N = columns(direction)
-    if not (isinstance(k, torch.Tensor) and k.requires_grad) and float(k) == 0:  # a sphere: c |p|^2 - 2 z, fewer operations
+    if not (isinstance(k, torch.Tensor) and k.requires_grad) and host_float(k) == 0:  # a sphere: c |p|^2 - 2 z, fewer operations
         F = torch.add(c * torch.addcmul(torch.addcmul(x * x, y, y), z, z), z, alpha=-2.0)
         G = N - c * torch.addcmul(torch.addcmul(x * L, y, M), z, N)
         H = c * torch.addcmul(torch.addcmul(L * L, M, M), N, N)

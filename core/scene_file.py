@@ -831,8 +831,10 @@ def parse_scene(data, filename=None, text=None):
                  fresnel_mode, coherent=coherent)
 
 
-def load_scene(filename):
-    """Read and check a scene file; raises `SceneFileError` naming the problem."""
+def load_scene(filename, dtype=None, device=None):
+    """Read and check a scene file; raises `SceneFileError` naming the problem. With `dtype`
+    or `device`, the scene cast there (`Scene.to`: every element and the detector; a trace
+    casts its scene itself, so this is for working with the geometry before one)."""
     filename = os.fspath(filename)
     try:
         with open(filename, "rb") as stream:
@@ -848,4 +850,9 @@ def load_scene(filename):
     except tomllib.TOMLDecodeError as error:
         match = re.search(r"line (\d+)", str(error))
         raise SceneFileError(f"not valid TOML: {error}", filename, int(match.group(1)) if match else None) from None
-    return parse_scene(data, filename, text)
+    scene = parse_scene(data, filename, text)
+    if dtype is None and device is None:
+        return scene
+    from .tracer import check_device
+
+    return scene.to(dtype, None if device is None else check_device(device))

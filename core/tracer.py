@@ -24,6 +24,9 @@ SPECTRAL_MAX = 64  # up to this many distinct wavelengths get a detector image e
 # arithmetic, small enough that a chunk's columns stay in the cores' L2 caches. Measured
 # on the achromat (benchmarks/bench_lens.py --chunk N): see README's lens section.
 CHUNK = 131072
+# The masked loop (`Tracer.run_masked`, CUDA's) asks whether any ray is still in flight
+# once every this many bounces: one host read per SYNC_EVERY bounces, none inside them.
+SYNC_EVERY = 4
 UNITS_PER_MM = {"mm": 1.0, "um": 1e3, "cm": 0.1, "m": 1e-3, "in": 1 / 25.4}
 
 
@@ -57,6 +60,15 @@ class TraceResult:
     stats: dict
     spectral: Optional[dict] = None
     fields: Optional[dict] = None
+
+    def to(self, device):
+        """The result with its tensors (image, spectral images, fields, paths) on `device`."""
+        move = lambda v: None if v is None else v.to(device)
+        paths = None if self.paths is None else Paths(*(move(getattr(self.paths, n)) for n in
+                                                        ("start", "end", "power", "ray", "wavelength")))
+        return TraceResult(move(self.image), paths, self.stats,
+                           None if self.spectral is None else {k: move(v) for k, v in self.spectral.items()},
+                           None if self.fields is None else {k: move(v) for k, v in self.fields.items()})
 
     @property
     def field(self):
@@ -123,9 +135,15 @@ class Bounce:
 
     def stop(self, rows, account):
         """The rays of `rows` end here; their power goes to `account` ('absorbed', 'detected')."""
+        tracer = self.tracer
+        if tracer.active is not None:  # the masked loop: `rows` are all the rays, the active ones stop
+            self.alive = self.alive & ~tracer.active
+            tracer.totals[account] = tracer.totals[account] + torch.where(tracer.active, tracer.power, 0.0).sum()
+            tracer.count(account, tracer.active)
+            return
         self.alive = self.alive.index_fill(0, rows, False)
-        self.tracer.totals[account] = self.tracer.totals[account] + kernels.pick_rows(self.tracer.power, rows).sum()
-        self.tracer.counts[account] += rows.numel()
+        tracer.totals[account] = tracer.totals[account] + kernels.pick_rows(tracer.power, rows).sum()
+        tracer.counts[account] += rows.numel()
 
     def add_phase(self, rows, phase):
         """A phase step `phase` (radians, a number or `[k]`) for the rays of `rows`, as an
@@ -139,11 +157,18 @@ class Bounce:
         otherwise. What an ideal lens or a reflection's phase change uses."""
         tracer = self.tracer
         if tracer.opl is not None and rows.numel():
+            if tracer.active is not None:
+                delta = torch.where(tracer.active, delta, 0.0)
             tracer.opl = tracer.opl.index_put((rows,), tracer.opl.index_select(0, rows) + delta.to(tracer.opl.dtype))
 
-    def skip(self, rows):
-        """The rays of `rows` are certified not to meet the current element on their next
-        segment: the next bounce does not test them against it."""
+    def skip(self, rows, where=None):
+        """The rays of `rows` (those of them in the mask `where`) are certified not to meet
+        the current element on their next segment: the next bounce does not test them
+        against it (an economy of the compacting loop; the masked loop tests every ray)."""
+        if self.tracer.active is not None:
+            return
+        if where is not None:
+            rows = rows if kernels.allof(where) else rows[where]
         if rows.numel() == self.skipped.shape[1]:
             self.skipped[self.element] = True
         elif rows.numel():
@@ -166,7 +191,7 @@ class Tracer:
         self.method = None
         if self.coherent and scene.detector is not None:
             self.method = scene.detector.field or ("huygens" if scene.elements else "binning")
-        self.samples, self.huygens_plane = [], None
+        self.samples, self.huygens_plane, self.sample_masks = [], None, []
         if scene.detector is not None:
             from .elements import Element
 
@@ -180,6 +205,7 @@ class Tracer:
         self.media = Media(materials.Constant(scene.ambient_index))
         for element in self.elements:
             element.register(self.media)
+            element.prepare(device)
         self.dtype, self.device = dtype, device
         self.fresnel, self.absorption = scene.fresnel, scene.absorption
         self.fresnel_mode = getattr(scene, "fresnel_mode", "roulette")
@@ -223,6 +249,11 @@ class Tracer:
                 self.field = torch.zeros(2, groups, height, width, dtype=dtype, device=device)
         self.keep = keep
         self.segments = []
+        # The masked loop (`run_masked`): the rays on the element whose interaction runs now
+        # (a bool mask over all the chunk's rays; None in the compacting loop, `run`).
+        self.active = None
+        self.kept_rows = None
+        self.masked = False
         self.escape_length = escape_length
         # Per chunk (see `begin`): ids (rows of the chunk), the first ray's id, media, and
         # per ray the column of its wavelength in the index table, its wavelength, absorption.
@@ -287,6 +318,8 @@ class Tracer:
         group = None if self.field_groups() == 1 else self.wavelength_rows(rows)
         self.samples.append((points, amplitude, self.opl.index_select(0, rows), direction,
                              self.tube_area(rows), group))
+        if self.active is not None:  # the masked loop: the active ones, picked after the trace
+            self.sample_masks.append(self.active)
         if self.keeps is not None:  # drawn: on along the geometric ray to the detector's plane
             detector = self.scene.detector
             den = kernels.dot3(direction, detector.normal)
@@ -313,6 +346,10 @@ class Tracer:
         zero = torch.zeros(height, width, dtype=torch.complex128 if self.dtype == torch.float64 else torch.complex64,
                            device=self.device)
         out = {w: zero for w in keys}
+        if self.sample_masks:  # the masked loop's samples: all rays at each capture, picked once here
+            self.samples = [tuple(None if v is None else v[mask] for v in sample)
+                            for sample, mask in zip(self.samples, self.sample_masks)]
+            self.sample_masks = []
         if not self.samples:
             return out
         points, amplitude, opl, direction, area, group = (
@@ -340,6 +377,9 @@ class Tracer:
         in a coherent binning trace, their complex amplitudes into the field."""
         groups = self.image.shape[0]
         group = None if groups == 1 else self.wavelength_rows(rows)
+        if self.active is not None:  # the masked loop: the others land nowhere, with nothing
+            points = torch.where(self.active.unsqueeze(-1), points, detector.center.to(points.dtype))
+            power = torch.where(self.active, power, 0.0)
         if self.method != "binning":
             self.image = self.image + detector.splat(points, power, group, groups)
             return
@@ -348,6 +388,13 @@ class Tracer:
         k = 2.0 * math.pi / self.wavelength_of_rows(rows)
         self.field = self.field + detector.splat_field(points, direction, amplitude, self.opl.index_select(0, rows), k,
                                                        group, groups)
+
+    def count(self, name, mask):
+        """Count the rays of the bool `mask` (of the interaction's rays; in the masked loop
+        the active ones among them) under `name`: a tensor, read once after the trace."""
+        if self.active is not None:
+            mask = mask & self.active
+        self.counts[name] = self.counts[name] + mask.sum()
 
     def note_residual(self, value):
         if value is not None and value.numel():
@@ -376,9 +423,18 @@ class Tracer:
         lengths, absorption in glass); where not, `travel` has nothing to do."""
         return self.opl is not None or self.length is not None or self.alpha_table is not None
 
-    def draw(self, rows, start, end):
-        """Keep the segments `start -> end` of the `rows` whose emitted ray is drawn."""
+    def draw(self, rows, start, end, mask=None):
+        """Keep the segments `start -> end` of the `rows` whose emitted ray is drawn. In the
+        masked loop (`rows` all the rays) those of the drawn rays in `mask` (default: the
+        active ones), kept with their mask and picked after the trace."""
         if self.keeps is None:
+            return
+        if self.kept_rows is not None and rows.numel() == self.ids.numel():
+            mask = self.active if mask is None else mask
+            k = self.kept_rows
+            wavelength = None if self.wavelength is None else self.wavelength.index_select(0, k)
+            self.segments.append((start.index_select(0, k), end.index_select(0, k), self.power.index_select(0, k),
+                                  k + self.first, wavelength, mask.index_select(0, k)))
             return
         ids = self.ids.index_select(0, rows)
         kept = self.keeps.index_select(0, ids)
@@ -468,12 +524,14 @@ class Tracer:
                 raise ValueError(f"rays: a coherent trace needs each ray's {', '.join(missing)} (Rays(..., wavelength=, "
                                  "opl=, area=, spread=); a scene's sources give them)")
             self.area, self.spread = rays.area, rays.spread
-        self.keeps = None
+        self.keeps = self.kept_rows = None
         if self.keep is not None:
             lo, hi = (int(v) for v in torch.searchsorted(self.keep, torch.tensor([first, first + m], device=device)))
             if hi > lo:
                 self.keeps = torch.zeros(m, dtype=torch.bool, device=device)
                 self.keeps[self.keep[lo:hi] - first] = True
+                if self.masked:
+                    self.kept_rows = self.keep[lo:hi] - first
         self.keeps_paths = self.keeps is not None
 
     def run(self, rays, max_bounces):
@@ -541,6 +599,91 @@ class Tracer:
             self.medium = step.medium.index_select(0, live)
             self.ids = self.ids.index_select(0, live)
         return bounces
+
+
+    def nearest_masked(self, rays, alive, leaving_element, leaving):
+        """`nearest` for the masked loop: every element tested against every ray, and one
+        hit record over all of them by selection (no rows, nothing read from the device):
+        `(which [m], Hit)`. A ray that is not `alive`, or meets nothing, has which = -1, its
+        start as point and -direction as normal (finite values for the masked arithmetic)."""
+        m = len(rays)
+        best = torch.full((m,), float("inf"), dtype=rays.dtype, device=rays.device)
+        which = torch.full((m,), -1, dtype=torch.long, device=rays.device)
+        hits = []
+        for k, element in enumerate(self.elements):
+            hit = element.intersect(rays, torch.where(leaving_element == k, leaving, -1))
+            t = torch.where(hit.mask & alive, hit.t.detach(), float("inf"))
+            closer = t < best
+            best, which = torch.where(closer, t, best), torch.where(closer, k, which)
+            hits.append(hit)
+        from .ray import Hit
+
+        t = torch.full((m,), float("inf"), dtype=rays.dtype, device=rays.device)
+        point, normal = rays.origin, -rays.direction
+        front = torch.zeros(m, dtype=torch.bool, device=rays.device)
+        index = torch.full((m,), -1, dtype=torch.long, device=rays.device)
+        for k, hit in enumerate(hits):
+            win = which == k
+            column = win.unsqueeze(-1)
+            t = torch.where(win, hit.t, t)
+            point = torch.where(column, hit.point, point)
+            normal = torch.where(column, hit.normal.to(normal.dtype), normal)
+            front = torch.where(win, hit.front, front)
+            index = torch.where(win, hit.index, index)
+        return which, Hit(t, point, normal, which >= 0, front, index)
+
+    def run_masked(self, rays, max_bounces):
+        """`run` without compaction, for devices that should never wait for the host (CUDA):
+        every ray stays in the chunk's arrays, finished ones masked out; each element is
+        intersected with all of them and its interaction applied to those whose nearest hit
+        it is (`self.active`); statistics are tensors. The host reads the device once every
+        `SYNC_EVERY` bounces (is any ray still in flight?), never inside a bounce. Returns
+        the last bounce that had rays in flight (a 0-d tensor)."""
+        self.power, self.opl = rays.power, rays.opl
+        m = len(rays)
+        device = self.device
+        self.length = torch.zeros(m, dtype=rays.dtype, device=device) if self.coherent else None
+        alive = torch.ones(m, dtype=torch.bool, device=device)
+        leaving_element = torch.full((m,), -1, dtype=torch.long, device=device)
+        leaving = torch.full((m,), -1, dtype=torch.long, device=device)
+        everyone = torch.arange(m, device=device)
+        last = torch.zeros((), dtype=torch.long, device=device)
+        origin, direction, wavelength = rays.origin, rays.direction, rays.wavelength
+        finished = False
+        for bounce in range(max_bounces):
+            if bounce and bounce % SYNC_EVERY == 0 and not bool(alive.any()):
+                finished = True
+                break
+            last = torch.where(alive.any(), bounce, last)
+            rays = Rays(origin, direction, wavelength, self.power, self.opl)
+            which, hit = self.nearest_masked(rays, alive, leaving_element, leaving)
+            if self.keeps is not None:
+                end = torch.where(hit.mask.unsqueeze(-1), hit.point, origin + self.escape_length * direction)
+                self.draw(everyone, origin, end, alive)
+            miss = alive & ~hit.mask
+            self.totals["escaped"] = self.totals["escaped"] + torch.where(miss, self.power, 0.0).sum()
+            self.count("escaped", miss)
+            step = Bounce(self, rays, hit)
+            if self.tracks_travel():
+                self.travel(step, everyone, torch.where(hit.mask, hit.t, 0.0))
+            rays = Rays(origin, direction, wavelength, self.power, self.opl)
+            step.rays = rays
+            # (a surface index only where it is this element's: another's may be out of its range)
+            for k, element in enumerate(self.elements):
+                self.active = hit.mask & (which == k)
+                step.element, step.element_surface = k, element.surface
+                index = torch.where(self.active, hit.index, 0)
+                self.note_residual(torch.where(self.active, element.residual(hit.point, index), 0.0))
+                element.interact(step, everyone, hit)
+            self.active = None
+            alive = step.alive
+            origin, direction = step.origin, step.direction
+            leaving_element, leaving, self.medium = which, step.leaving, step.medium
+        if not finished:  # rays still in flight after max_bounces are lost
+            last = torch.where(alive.any(), max_bounces, last)
+            self.totals["lost"] = self.totals["lost"] + torch.where(alive, self.power, 0.0).sum()
+            self.count("lost", alive)
+        return last
 
 
 class Capture(Interaction):
@@ -631,8 +774,12 @@ def huygens_sampling(points, direction, area, normal, pixels, wavelength, unit, 
 
 def _put(tensor, rows, values, name, bounce):
     """`tensor` with `rows` replaced by `values`: in place on the bounce's own copy when no
-    gradient is involved (one copy per bounce, not one per write)."""
+    gradient is involved (one copy per bounce, not one per write). In the masked loop
+    `rows` are all the rays and only the tracer's active ones change."""
     values = values.to(tensor.dtype)
+    active = bounce.tracer.active
+    if active is not None:
+        return torch.where(active.view(-1, *(1,) * (tensor.ndim - 1)), values, tensor)
     if rows.numel() == tensor.shape[0]:  # rows are sorted and distinct: all of them, in order
         return values
     if torch.is_grad_enabled() and (tensor.requires_grad or values.requires_grad):
@@ -686,7 +833,7 @@ def _index(material, wavelength):
 
 
 def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_length=None, chunk=CHUNK, memory=None,
-          progress=None, threads="auto", span=None):
+          progress=None, threads="auto", span=None, masked=None):
     """Follow the rays of `scene` (or the given `rays`) until they are absorbed, detected,
     leave the scene, or exceed `scene.max_bounces`.
 
@@ -723,9 +870,16 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
     `span`: `(start, stop)`, trace only the rays `start ... stop - 1` of the m in all (one
     shard of the trace: ray ids, kept paths and powers as in the whole, `stats["rays"]` the
     shard's count); `core.distributed.trace` gives each process one and sums the results.
+    `masked`: trace with the masked loop (`Tracer.run_masked`: no ray is dropped from the
+    arrays, so the host never waits for the device inside a bounce) rather than the
+    compacting one (`Tracer.run`: finished rays dropped, each element tested only against
+    the rays that may reach it, fastest on a CPU); None (the default) picks the masked loop
+    on any device but the CPU. Both give the same images and statistics (but for the
+    Fresnel roulette's draws).
     Returns a `TraceResult` (image `[H, W]` or None, paths or None, stats).
     """
     clock = time.perf_counter()
+    device = check_device(device if rays is None else rays.device)
     if dtype is None:
         dtype = torch.float64 if scene.coherent else torch.float32
     chunk = chunk_size(chunk, memory, dtype if rays is None else rays.dtype)
@@ -755,10 +909,13 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
             if out.power is None:
                 out = dataclasses.replace(out, power=torch.full((len(out),), 1.0 / m0, dtype=dtype, device=device))
             return out
+    if masked is None:
+        masked = device.type != "cpu"
     scene = scene.to(dtype, device)
     keep = _kept_rays(keep_paths, m0, device)
     lo, hi = _span(span, m0)
     tracer = Tracer(scene, m0, wavelengths, keep, escape_length, dtype, device)
+    tracer.masked = bool(masked)
     emitted = torch.zeros((), dtype=dtype, device=device)
     bounces = 0
     chunks = -(-(hi - lo) // chunk)
@@ -771,14 +928,18 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
             rays_k = part(first, stop)
             emitted = emitted + rays_k.power.sum()
             tracer.begin(rays_k, first)
-            bounces = max(bounces, tracer.run(rays_k, scene.max_bounces))
+            if tracer.masked:
+                with kernels.no_host_reads():
+                    bounces = torch.maximum(torch.as_tensor(bounces, device=device), tracer.run_masked(rays_k, scene.max_bounces))
+            else:
+                bounces = max(bounces, tracer.run(rays_k, scene.max_bounces))
             if progress is not None:
                 progress(stop - lo, hi - lo)
     finally:
         pool.close()
     paths = None
     if isinstance(keep_paths, torch.Tensor) or keep_paths:
-        s = tracer.segments
+        s = [x if len(x) == 5 else tuple(None if v is None else v[x[5]] for v in x[:5]) for x in tracer.segments]
         if s:
             paths = Paths(*(torch.cat([x[i] for x in s]) for i in range(4)),
                           wavelength=None if s[0][4] is None else torch.cat([x[4] for x in s]))
@@ -790,7 +951,7 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
         "rays": hi - lo,
         "chunk": chunk,
         "threads": pool.chosen,
-        "bounces": bounces,
+        "bounces": int(bounces),
         "emitted_power": float(emitted.detach()),
         **{f"{k}_power": v for k, v in totals.items()},
         **{f"{k}_rays": int(v) for k, v in tracer.counts.items()},
@@ -829,6 +990,27 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
 # 1,350), rounded up.
 BYTES_PER_RAY = {4: 900, 8: 1400}
 MIN_CHUNK = 1024
+
+
+def check_device(device):
+    """`device` as a torch.device, where torch can use it here; else a ValueError saying why."""
+    try:
+        device = torch.device(device)
+    except (RuntimeError, TypeError) as error:
+        raise ValueError(f"device: expected 'cpu', 'cuda' or 'cuda:N', got {device!r}") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            build = "a CPU build of torch" if torch.version.cuda is None else f"torch built for CUDA {torch.version.cuda}"
+            raise ValueError(f"device: {str(device)!r} asked for, but torch here has no CUDA device ({build}, "
+                             f"torch.cuda.is_available() is False); use 'cpu'")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(f"device: {str(device)!r} asked for, but torch sees {torch.cuda.device_count()} CUDA "
+                             f"device(s) (0..{torch.cuda.device_count() - 1})")
+    elif device.type != "cpu":
+        backend = getattr(torch, device.type, None)
+        if backend is None or not getattr(backend, "is_available", lambda: False)():
+            raise ValueError(f"device: {str(device)!r} is not available to torch here; use 'cpu'")
+    return device
 
 
 def chunk_size(chunk, memory, dtype):

@@ -95,7 +95,7 @@ def _trace_or_render(args):
                      resolution=getattr(args, "resolution", None), draw_rays=getattr(args, "draw_rays", None),
                      render=args.command == "render", rays=args.rays, exit_on_interrupt=True, memory=args.memory,
                      threads=args.threads, dtype=_dtype(args.dtype), blend_only=getattr(args, "blend_only", False),
-                     image_npy=args.image_npy)
+                     image_npy=args.image_npy, device=args.device)
     except (SceneFileError, ValueError) as error:  # pipeline.OutputError is a ValueError
         print(f"error: {error}", file=sys.stderr)
         return 1
@@ -144,7 +144,8 @@ def _blend_each(args, names):
         try:
             summary = pipeline.run(scene, out=os.path.join(args.out, name), samples=args.samples, resolution=args.resolution,
                          draw_rays=args.draw_rays, render=True, rays=args.rays, exit_on_interrupt=True,
-                         memory=args.memory, threads=args.threads, dtype=_dtype(args.dtype), blend_only=True)
+                         memory=args.memory, threads=args.threads, dtype=_dtype(args.dtype), blend_only=True,
+                         device=args.device)
         except (SceneFileError, ValueError) as error:
             print(f"error: {error}", file=sys.stderr)
             return 1
@@ -163,6 +164,16 @@ def _scenes(args):
         print(f"{name:<12} {scene.name}: {len(scene.sources)} source(s), {rays:,} rays, {len(scene.elements)} element(s)"
               f"{', detector' if scene.detector else ''}{', camera' if scene.camera else ''}   ({path})")
     return 0
+
+
+def _device(text):
+    """A trace device torch can use here (argparse names the option in front of the message)."""
+    from core.tracer import check_device
+
+    try:
+        return str(check_device(text))
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error).split(": ", 1)[-1]) from None
 
 
 def _threads(text):
@@ -218,6 +229,9 @@ def parser():
                                  help="also write detector.npy: the detector image [H, W] in W per pixel, float64")
         command.add_argument("--rays", type=_positive, default=None,
                              help="rays per source (an integer >= 1), overriding the scene file")
+        command.add_argument("--device", type=_device, default="cpu",
+                             help="where the trace runs: cpu (default), cuda, cuda:N (a CUDA build of torch and a GPU; "
+                                  "the trace's masked loop never waits for the device inside a bounce)")
         command.add_argument("--threads", type=_threads, default="auto",
                              help="torch threads for the trace: 'auto' (default: torch's, or one where the cores are "
                                   "busy and one is faster, timed as the trace goes), 'torch' (torch's setting as it is), "

@@ -473,7 +473,7 @@ def _sigint_noted():
 
 def run(scene=None, out="out", samples=None, resolution=None, draw_rays=None, render=True, rays=None,
         quiet=False, dtype=None, exit_on_interrupt=False, memory=MEMORY_BUDGET, threads="auto", blend_only=False,
-        image_npy=False):
+        image_npy=False, device="cpu"):
     """Trace (and render) a scene file or a built-in scene name; returns the summary dict.
 
     Writes into `out`: `detector.png` (if the scene has a detector), and when rendering
@@ -497,6 +497,8 @@ def run(scene=None, out="out", samples=None, resolution=None, draw_rays=None, re
     settings (samples, seed, resolution, the output `//render_####.png` beside the file) and its
     camera, but render nothing (a job for a render farm: `blender -b scene.blend -f 1`).
     `image_npy`: also write `detector.npy`, the detector image `[H, W]` (W per pixel, float64).
+    `device`: where the trace runs ("cpu", "cuda", "cuda:1": `core.tracer.trace`'s); the
+    result comes back to the CPU for the outputs and Blender.
 
     Sharded (launched by torchrun, several processes: `core.distributed`): every process
     loads the scene and traces its share of the rays; rank 0 gets the whole trace, writes the
@@ -509,11 +511,11 @@ def run(scene=None, out="out", samples=None, resolution=None, draw_rays=None, re
         distributed.init()
     try:
         if distributed.active() and distributed.rank() != 0:
-            return _share(scene, draw_rays, render, rays, dtype, memory, threads)
+            return _share(scene, draw_rays, render, rays, dtype, memory, threads, device)
         gate = _Gate()
         try:
             return _run(scene, out, samples, resolution, draw_rays, render, rays, quiet, dtype, exit_on_interrupt,
-                        memory, threads, blend_only, image_npy, gate)
+                        memory, threads, blend_only, image_npy, gate, device)
         except BaseException:
             gate.close()
             raise
@@ -542,7 +544,7 @@ class _Gate:
             distributed.agree(False)
 
 
-def _share(scene, draw_rays, render, rays, dtype, memory, threads):
+def _share(scene, draw_rays, render, rays, dtype, memory, threads, device="cpu"):
     """A rank other than 0 of a sharded `run`: the same scene and its share of the trace, no output."""
     path = resolve_scene(scene)
     try:
@@ -557,7 +559,7 @@ def _share(scene, draw_rays, render, rays, dtype, memory, threads):
         return {"scene": scene_obj.name, "file": path, "stats": None, "rank": distributed.rank()}
     with torch.no_grad():
         result = distributed.trace(scene_obj, keep_paths=scene_obj.drawn_rays(keep) if render and keep else 0,
-                                   dtype=dtype, memory=memory, threads=threads)
+                                   dtype=dtype, memory=memory, threads=threads, device=device)
     return {"scene": scene_obj.name, "file": path, "stats": result.stats, "rank": distributed.rank()}
 
 
@@ -574,7 +576,7 @@ def _load(path, rays):
 
 
 def _run(scene, out, samples, resolution, draw_rays, render, rays, quiet, dtype, exit_on_interrupt, memory, threads,
-         blend_only=False, image_npy=False, gate=None):
+         blend_only=False, image_npy=False, gate=None, device="cpu"):
     if blend_only and not render:
         raise ValueError("blend_only: a .blend file is written by `render` (render=True), not by `trace`")
     names = ("detector.png", "render.png", "scene.blend", "summary.json") if render else ("detector.png", "summary.json")
@@ -585,7 +587,7 @@ def _run(scene, out, samples, resolution, draw_rays, render, rays, quiet, dtype,
         outputs.open()
         with Interrupts(outputs, exit_now=exit_on_interrupt) as interrupts:
             summary, written = _stages(outputs, scene, samples, resolution, draw_rays, render, rays, quiet, dtype,
-                                       interrupts, memory, threads, blend_only, image_npy, gate)
+                                       interrupts, memory, threads, blend_only, image_npy, gate, device)
             interrupts.check()
             with _sigint_noted():
                 outputs.commit(written)
@@ -600,7 +602,7 @@ def _run(scene, out, samples, resolution, draw_rays, render, rays, quiet, dtype,
 
 
 def _stages(outputs, scene, samples, resolution, draw_rays, render, rays, quiet, dtype, interrupts, memory=None,
-            threads="auto", blend_only=False, image_npy=False, gate=None):
+            threads="auto", blend_only=False, image_npy=False, gate=None, device="cpu"):
     """The work of `run`, every file written into the run's temporary folder. Returns the summary
     and the names of the files written."""
     log = []
@@ -629,7 +631,8 @@ def _stages(outputs, scene, samples, resolution, draw_rays, render, rays, quiet,
     with Stage("trace", log, quiet) as stage:
         with torch.no_grad():
             result = distributed.trace(scene_obj, keep_paths=scene_obj.drawn_rays(keep) if render and keep else 0,
-                                       dtype=dtype, memory=memory, progress=stage.advance, threads=threads)
+                                       dtype=dtype, memory=memory, progress=stage.advance, threads=threads,
+                                       device=device).to("cpu")
         s = result.stats
         shared = f" over {s['processes']} processes" if "processes" in s else ""
         stage.figure = (f"{s['rays']:,} rays{shared}; max |hit - surface| {s['max_surface_residual']:.2e}; "

@@ -28,6 +28,7 @@ from .aperture import Circular
 from .base import Surface, Tessellation, make_hit
 
 NEWTON_STEPS = 32  # cap of the asphere iteration (it converges in 3 to 6 steps in practice)
+CHECK_EVERY = 8  # the iteration's convergence read every this many steps inside `kernels.no_host_reads`
 
 
 def curvature_of(radius, like):
@@ -90,7 +91,7 @@ class Sag(Surface):
         radius = self.radius_of_curvature
         if radius.requires_grad:
             return curvature_of(radius, self.position)
-        key = (float(radius), self.position.dtype, self.position.device)
+        key = (kernels.host_float(radius), self.position.dtype, self.position.device)
         if self._curvature is None or self._curvature[0] != key:
             self._curvature = (key, curvature_of(radius, self.position))
         return self._curvature[1]
@@ -102,11 +103,11 @@ class Sag(Surface):
 
     @property
     def aspheric_terms(self):
-        return bool(self.aspheric.numel()) and bool((self.aspheric != 0).any())
+        return bool(self.aspheric.numel()) and any(v != 0 for v in kernels.host_value(self.aspheric))
 
     def rim_radius(self):
         """The r at which the conic's square root reaches 0 (None if it never does)."""
-        ck = float(self.curvature.detach()) ** 2 * (1.0 + float(self.conic.detach()))
+        ck = kernels.host_float(self.curvature) ** 2 * (1.0 + kernels.host_float(self.conic))
         return None if ck <= 0 else 1.0 / math.sqrt(ck)
 
     def sag(self, r2):
@@ -173,7 +174,8 @@ class Sag(Surface):
     def _bracket_slab(self):
         """(z_min, z_max, reach) of the surface over its aperture (sampled finely, widened;
         recomputed when a parameter changes, e.g. in an optimization loop)."""
-        key = (float(self.radius_of_curvature.detach()), float(self.conic.detach()), tuple(self.aspheric.detach().tolist()))
+        key = (kernels.host_float(self.radius_of_curvature), kernels.host_float(self.conic),
+               tuple(kernels.host_value(self.aspheric)))
         if self._bracket is None or self._bracket_key != key:
             self._bracket_key = key
             with torch.no_grad():
@@ -194,7 +196,7 @@ class Sag(Surface):
             inv = 1.0 / torch.where(n.abs() > 0, n, torch.full_like(n, 1e-300))
             a, b = (z_lo - od[:, 2]) * inv, (z_hi - od[:, 2]) * inv
             lo, hi = torch.minimum(a, b), torch.maximum(a, b)
-            c1, c2, real = kernels.cylinder_roots(od, dd, torch.tensor(reach, dtype=od.dtype, device=od.device))
+            c1, c2, real = kernels.cylinder_roots(od, dd, od.new_full((), reach))  # (new_full: no copy from the host)
             lo = torch.where(real, torch.maximum(lo, c1), lo)
             hi = torch.where(real, torch.minimum(hi, c2), hi)
             inside = torch.addcmul(od[:, 0] * od[:, 0], od[:, 1], od[:, 1]) <= reach * reach
@@ -218,8 +220,11 @@ class Sag(Surface):
                 moved = (new - t).abs()
                 t = torch.where(bracketed, new, t)
                 self.last_iterations = step + 1
-                if not bool((bracketed & (moved > self.newton_ulps * kernels.eps(t) * t.abs().clamp(min=1e-30))).any()):
-                    break
+                # (converged? asked every step; every CHECK_EVERY steps where the host should not
+                # wait for the device, `kernels.no_host_reads`: steps at a converged root stay there)
+                if kernels.host_reads() or (step + 1) % CHECK_EVERY == 0:
+                    if not bool((bracketed & (moved > self.newton_ulps * kernels.eps(t) * t.abs().clamp(min=1e-30))).any()):
+                        break
             mask = bracketed
             if self.aperture is not None:
                 p = torch.addcmul(od, t.unsqueeze(-1), dd)
@@ -251,7 +256,7 @@ class Sag(Surface):
         if not self.aspheric_terms:  # the conic's gradient (c x, c y, c (1 + k) z - 1), of length sqrt(1 - k c^2 r^2)
             c, k = self.curvature, self.conic
             n = (c * x, c * y, (c * (1.0 + k) * z if ckz is None else ckz) - 1.0)
-            if float(k.detach()) == 0 and not k.requires_grad:  # (the length's derivative in k is not 0 at k = 0)
+            if not k.requires_grad and kernels.host_float(k) == 0:  # (the length's derivative in k is not 0 at k = 0)
                 return n
             r2 = torch.addcmul(x * x, y, y)
             # (clamped: off the surface, for the misses, the root stays finite)
@@ -281,7 +286,7 @@ class Sag(Surface):
             x, y, z = p.unbind(-1)
             r2 = torch.addcmul(x * x, y, y)
             F = torch.addcmul(c * r2, c * (1.0 + k) * z - 2.0, z)
-            return F.abs() * (0.5 if float(k.detach()) == 0 else 0.5 * torch.rsqrt((1.0 - k * c * c * r2).clamp(min=1e-300)))
+            return F.abs() * (0.5 if kernels.host_float(k) == 0 else 0.5 * torch.rsqrt((1.0 - k * c * c * r2).clamp(min=1e-300)))
         r2 = torch.addcmul(p[:, 0] * p[:, 0], p[:, 1], p[:, 1])
         z, slope = self.sag(r2)
         return (p[:, 2] - z).abs() * torch.rsqrt(1.0 + 4.0 * slope * slope * r2)

@@ -22,7 +22,7 @@ class Sphere(Surface):
     def intersect(self, rays, leaving=None):
         t, mask = kernels.sphere_intersect(rays.origin, rays.direction, self.center, self.radius)
         leave = leaving_mask(leaving, len(rays), rays.device)
-        if bool(leave.any()):
+        if kernels.anyof(leave):
             # A ray leaving the sphere meets it again only at the other root of the
             # quadratic, -2 f.d / d.d (the product of the roots is ~0 for it).
             f = rays.origin - self.center
