@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -123,7 +124,10 @@ def test_bad_command_line_values_are_refused():
     (["render", "--draw-rays", "2.5"], "argument --draw-rays: expected an integer >= 0, got '2.5'"),
     (["render", "--resolution", "96by72"], "argument --resolution: expected WIDTHxHEIGHT such as 640x480, got '96by72'"),
     (["render", "--resolution", "0x72"], "argument --resolution: expected WIDTHxHEIGHT with both sizes >= 1, got '0x72'"),
-])
+    (["trace", "--device", "gpu0"], "argument --device: expected 'cpu', 'cuda' or 'cuda:N', got 'gpu0'"),
+] + ([] if torch.cuda.is_available() else [
+    (["trace", "--device", "cuda"], "argument --device: 'cuda' asked for, but torch here has no CUDA device"),
+]))
 def test_command_line_messages_give_the_option_the_bound_and_the_value(argv, message, capsys):
     from odak_blender.__main__ import parser
 
@@ -138,6 +142,30 @@ def test_command_line_bounds_accept_their_edge_values():
 
     args = parser().parse_args(["render", "--rays", "1", "--samples", "1", "--draw-rays", "0", "--resolution", "1x1"])
     assert (args.rays, args.samples, args.draw_rays, args.resolution) == (1, 1, 0, (1, 1))
+    assert parser().parse_args(["trace", "--device", "cpu"]).device == "cpu"
+
+
+def test_trace_on_a_named_device_gives_the_same_image(tmp_path):
+    """`trace --device cpu` (the device the trace runs on, named) against the default run,
+    and the masked loop (the one a CUDA trace runs) from Python against both."""
+    import numpy as np
+
+    from core.scene_file import load_scene
+    from core.tracer import trace
+    from odak_blender import pipeline
+
+    plain, named = tmp_path / "plain", tmp_path / "named"
+    assert cli("trace", "achromat", "--rays", "2000", "--out", str(plain), "--image-npy").returncode == 0
+    done = cli("trace", "achromat", "--rays", "2000", "--out", str(named), "--image-npy", "--device", "cpu")
+    assert done.returncode == 0, done.stderr
+    a, b = np.load(plain / "detector.npy"), np.load(named / "detector.npy")
+    assert a.sum() > 0 and np.array_equal(a, b)
+    scene = load_scene(pipeline.resolve_scene("achromat"), dtype=torch.float64)
+    assert scene.elements[1].lens_surfaces[0].position.dtype == torch.float64
+    for source in scene.sources:
+        source.set_count(2000)
+    masked = trace(scene, masked=True).image.double().numpy()
+    assert np.abs(masked - a).max() <= 1e-4 * a.max()  # (float32: the lens traced surface by surface)
 
 
 def test_achromat_prints_its_first_order_properties_and_renders(tmp_path):

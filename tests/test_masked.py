@@ -323,3 +323,20 @@ def test_masked_asphere_reads_its_convergence_once_a_bounce():
     iterations = min(checks * every, scene.max_bounces)  # (the loop runs on to its next check)
     assert 1 <= newton <= iterations and all(f[-1].endswith(("run_masked", "_newton")) for _, f in syncs.stacks)
     assert sag.NEWTON_STEPS // sag.CHECK_EVERY >= 1
+
+
+def test_masked_coherent_binning_with_a_mirror():
+    """Lloyd's mirror binned (the direct and reflected waves on one detector, the mirror's pi,
+    the tubes' growth): the complex field of both loops, float64."""
+    from core.surfaces import Rectangular
+
+    source = ConeSource([0.0, 0.5, 0.0], [0.0, -0.005, 1.0], half_angle=0.3, rays=20_000, wavelength=632.8)
+    mirror = Element("mirror", Plane([0.0, 0.0, 75.0], [0.0, 1.0, 0.0], aperture=Rectangular(4.0, 50.0),
+                                     up=[0.0, 0.0, 1.0]), "reflect")
+    detector = Detector([0.0, 0.25, 100.0], [0.0, 0.0, -1.0], [0.04, 0.5], (4, 50), up=[0.0, 1.0, 0.0], field="binning")
+    scene = Scene([source], [mirror], detector, coherent=True)
+    a, b = both(scene)
+    assert a.stats["field"] == "binning"
+    assert_same(a, b)
+    fa, fb = a.field, b.field
+    assert float((fa - fb).abs().max() / fa.abs().max()) < 1e-12
