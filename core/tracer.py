@@ -27,6 +27,7 @@ CHUNK = 131072
 # The masked loop (`Tracer.run_masked`, CUDA's) asks whether any ray is still in flight
 # once every this many bounces: one host read per SYNC_EVERY bounces, none inside them.
 SYNC_EVERY = 4
+COMPACT_BELOW = 0.75  # ... and drops the finished rays where at most this fraction is left
 UNITS_PER_MM = {"mm": 1.0, "um": 1e3, "cm": 0.1, "m": 1e-3, "in": 1 / 25.4}
 
 
@@ -431,10 +432,11 @@ class Tracer:
             return
         if self.kept_rows is not None and rows.numel() == self.ids.numel():
             mask = self.active if mask is None else mask
-            k = self.kept_rows
-            wavelength = None if self.wavelength is None else self.wavelength.index_select(0, k)
+            k = self.kept_rows  # (their rows now; `kept_valid`: still in the arrays, see `run_masked`)
+            ids = self.ids.index_select(0, k)
+            wavelength = None if self.wavelength is None else self.wavelength.index_select(0, ids)
             self.segments.append((start.index_select(0, k), end.index_select(0, k), self.power.index_select(0, k),
-                                  k + self.first, wavelength, mask.index_select(0, k)))
+                                  ids + self.first, wavelength, mask.index_select(0, k) & self.kept_valid))
             return
         ids = self.ids.index_select(0, rows)
         kept = self.keeps.index_select(0, ids)
@@ -532,6 +534,7 @@ class Tracer:
                 self.keeps[self.keep[lo:hi] - first] = True
                 if self.masked:
                     self.kept_rows = self.keep[lo:hi] - first
+                    self.kept_valid = torch.ones(hi - lo, dtype=torch.bool, device=device)
         self.keeps_paths = self.keeps is not None
 
     def run(self, rays, max_bounces):
@@ -637,8 +640,10 @@ class Tracer:
         every ray stays in the chunk's arrays, finished ones masked out; each element is
         intersected with all of them and its interaction applied to those whose nearest hit
         it is (`self.active`); statistics are tensors. The host reads the device once every
-        `SYNC_EVERY` bounces (is any ray still in flight?), never inside a bounce. Returns
-        the last bounce that had rays in flight (a 0-d tensor)."""
+        `SYNC_EVERY` bounces, never inside a bounce: which rays are still in flight (none:
+        the chunk is done; at most `COMPACT_BELOW` of the arrays: the finished ones are
+        dropped, so that they cost nothing more). Returns the last bounce that had rays in
+        flight (a 0-d tensor)."""
         self.power, self.opl = rays.power, rays.opl
         m = len(rays)
         device = self.device
@@ -651,9 +656,24 @@ class Tracer:
         origin, direction, wavelength = rays.origin, rays.direction, rays.wavelength
         finished = False
         for bounce in range(max_bounces):
-            if bounce and bounce % SYNC_EVERY == 0 and not bool(alive.any()):
-                finished = True
-                break
+            if bounce and bounce % SYNC_EVERY == 0:
+                live = alive.nonzero().squeeze(1)  # the one read of these SYNC_EVERY bounces
+                if live.numel() == 0:
+                    finished = True
+                    break
+                if live.numel() <= COMPACT_BELOW * alive.numel():
+                    pick = lambda v: None if v is None else v.index_select(0, live)
+                    origin, direction, wavelength = pick(origin), pick(direction), pick(wavelength)
+                    self.power, self.opl, self.length = pick(self.power), pick(self.opl), pick(self.length)
+                    self.medium, self.ids = pick(self.medium), pick(self.ids)
+                    leaving_element, leaving = pick(leaving_element), pick(leaving)
+                    if self.kept_rows is not None:  # the drawn rays' new rows (-1: finished, dropped)
+                        moved = torch.full_like(alive, -1, dtype=torch.long).index_put_((live,), torch.arange(
+                            live.numel(), device=device)).index_select(0, self.kept_rows)
+                        self.kept_valid = self.kept_valid & (moved >= 0)
+                        self.kept_rows = moved.clamp(min=0)
+                    alive = torch.ones(live.numel(), dtype=torch.bool, device=device)
+                    everyone = torch.arange(live.numel(), device=device)
             last = torch.where(alive.any(), bounce, last)
             rays = Rays(origin, direction, wavelength, self.power, self.opl)
             which, hit = self.nearest_masked(rays, alive, leaving_element, leaving)

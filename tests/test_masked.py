@@ -163,10 +163,10 @@ def count_bounce_syncs(scene, **kw):
 
 
 def test_masked_loop_reads_the_device_once_every_few_bounces():
-    """Over every analytic surface and interaction (stop, sphere with total internal
-    reflection, doublet with its edge, ideal lens, mirror, detector; Fresnel weights,
+    """Over every analytic surface and interaction (stop, glass ball, doublet, meniscus with
+    total internal reflection and its edge, ideal lens, mirror, detector; Fresnel weights,
     absorption, kept paths): the only host reads inside the loop are its checks, once
-    every SYNC_EVERY bounces, whether any ray is left."""
+    every SYNC_EVERY bounces, which rays are left."""
     every = tracer_module.SYNC_EVERY
     for scene in (bench(), bench(fresnel=True, mode="weight", absorption=True)):
         result, counted = count_bounce_syncs(scene, dtype=torch.float64, keep_paths=25)
@@ -176,7 +176,7 @@ def test_masked_loop_reads_the_device_once_every_few_bounces():
         assert bounces >= 6
         # the checks at bounce SYNC_EVERY, 2 SYNC_EVERY, ... up to the first after the last bounce with rays
         assert syncs.count == min((bounces + every) // every, (scene.max_bounces - 1) // every)
-        assert dict(syncs.names) == {"_local_scalar_dense": syncs.count}
+        assert dict(syncs.names) == {"nonzero": syncs.count}  # (which rays are left: the finished are dropped)
         assert all(frames[-1].endswith("run_masked") for _, frames in syncs.stacks)
 
 
@@ -318,8 +318,8 @@ def test_masked_asphere_reads_its_convergence_once_a_bounce():
     syncs, bounces = counted[0], result.stats["bounces"]
     every = tracer_module.SYNC_EVERY
     checks = min((bounces + every) // every, (scene.max_bounces - 1) // every)
-    newton = syncs.count - checks
-    assert dict(syncs.names) == {"_local_scalar_dense": syncs.count}
+    newton = syncs.names["_local_scalar_dense"]
+    assert dict(syncs.names) == {"nonzero": checks, "_local_scalar_dense": newton}
     iterations = min(checks * every, scene.max_bounces)  # (the loop runs on to its next check)
     assert 1 <= newton <= iterations and all(f[-1].endswith(("run_masked", "_newton")) for _, f in syncs.stacks)
     assert sag.NEWTON_STEPS // sag.CHECK_EVERY >= 1
