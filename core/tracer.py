@@ -24,6 +24,15 @@ SPECTRAL_MAX = 64  # up to this many distinct wavelengths get a detector image e
 # arithmetic, small enough that a chunk's columns stay in the cores' L2 caches. Measured
 # on the achromat (benchmarks/bench_lens.py --chunk N): see README's lens section.
 CHUNK = 131072
+# On one thread (`threads=1`, or "auto" on a busy machine, or a torchrun process) and
+# without gradients, the compacting loop traces each chunk in pieces whose columns are
+# PIECE_BYTES each (32,768 rays in float64, 65,536 in float32): they stay in the core's
+# 2 MB L2 cache through a bounce's few dozen live columns. The achromat, 1,000,000 rays,
+# float64, one thread, in one process, pieces and whole chunks in turn, best of 5, four
+# runs (benchmarks/bench_lens.py's lens): 0.375 / 0.494 / 0.511 / 0.527 s in pieces
+# against 0.442 / 0.568 / 0.504 / 0.607 s without. On two threads there is no gain (0.30
+# against 0.30 s), and float32 on one thread gains 5 % at most.
+PIECE_BYTES = 262144
 # The masked loop (`Tracer.run_masked`, CUDA's) asks whether any ray is still in flight
 # once every this many bounces: one host read per SYNC_EVERY bounces, none inside them.
 SYNC_EVERY = 4
@@ -947,12 +956,20 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
             pool.before(k)
             rays_k = part(first, stop)
             emitted = emitted + rays_k.power.sum()
-            tracer.begin(rays_k, first)
             if tracer.masked:
+                tracer.begin(rays_k, first)
                 with kernels.no_host_reads():
                     bounces = torch.maximum(torch.as_tensor(bounces, device=device), tracer.run_masked(rays_k, scene.max_bounces))
             else:
-                bounces = max(bounces, tracer.run(rays_k, scene.max_bounces))
+                # On one thread without gradients, the chunk in pieces whose columns stay in the
+                # core's cache (`PIECE`); on several, each thread has its share of every column.
+                piece = len(rays_k)
+                if pool.chosen == 1 and not torch.is_grad_enabled():
+                    piece = PIECE_BYTES // torch.finfo(dtype).bits * 8
+                for at in range(0, len(rays_k), piece):
+                    rays_p = rays_k if piece >= len(rays_k) else _rows(rays_k, at, at + piece)
+                    tracer.begin(rays_p, first + at)
+                    bounces = max(bounces, tracer.run(rays_p, scene.max_bounces))
             if progress is not None:
                 progress(stop - lo, hi - lo)
     finally:
@@ -1010,6 +1027,12 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
 # 1,350), rounded up.
 BYTES_PER_RAY = {4: 900, 8: 1400}
 MIN_CHUNK = 1024
+
+
+def _rows(rays, start, stop):
+    """The rays `start ... stop - 1` of `rays`, with all their fields (views, not copies)."""
+    return Rays(**{f.name: None if getattr(rays, f.name) is None else getattr(rays, f.name)[start:stop]
+                   for f in dataclasses.fields(rays)})
 
 
 def check_device(device):

@@ -70,6 +70,26 @@ def test_a_streamed_trace_equals_the_trace_of_all_rays_at_once():
     assert torch.allclose(key(parts.paths), key(whole.paths), rtol=1e-12, atol=0)
 
 
+def test_one_thread_traces_in_cache_sized_pieces_with_the_same_result(monkeypatch):
+    """On one thread without gradients each chunk is traced in pieces of PIECE_BYTES columns
+    (`core.tracer`): the image, statistics and kept paths are those of the whole chunk."""
+    scene = load_scene(resolve_scene("achromat"))
+    for s in scene.sources:
+        s.set_count(12000)  # about 36,000 rays: two pieces in float64
+    piece = tracer_module.PIECE_BYTES // 8
+    with torch.no_grad():
+        pieces = trace(scene, dtype=torch.float64, keep_paths=30, threads=1)
+        monkeypatch.setattr(tracer_module, "PIECE_BYTES", 10 ** 12)
+        whole = trace(scene, dtype=torch.float64, keep_paths=30, threads=1)
+    assert pieces.stats["rays"] > piece  # (more than one piece)
+    assert torch.allclose(pieces.image, whole.image, rtol=1e-12, atol=1e-18)
+    for key in ("detected_rays", "absorbed_rays", "escaped_rays", "bounces"):
+        assert pieces.stats[key] == whole.stats[key], key
+    for key in ("detected_power", "absorbed_power"):
+        assert pieces.stats[key] == pytest.approx(whole.stats[key], rel=1e-12), key
+    assert torch.equal(torch.sort(pieces.paths.ray).values, torch.sort(whole.paths.ray).values)
+
+
 def test_the_memory_budget_sets_the_chunk():
     per_ray = BYTES_PER_RAY[8]
     assert chunk_size(131072, None, torch.float64) == 131072
