@@ -962,9 +962,12 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
                     bounces = torch.maximum(torch.as_tensor(bounces, device=device), tracer.run_masked(rays_k, scene.max_bounces))
             else:
                 # On one thread without gradients, the chunk in pieces whose columns stay in the
-                # core's cache (`PIECE`); on several, each thread has its share of every column.
+                # core's cache (`PIECE_BYTES`); on several, each thread has its share of every
+                # column. Not under the Fresnel roulette, whose draws follow the chunk: a trace
+                # of a seed gives the same rays whatever the thread count.
                 piece = len(rays_k)
-                if pool.chosen == 1 and not torch.is_grad_enabled():
+                drawn = tracer.fresnel and tracer.fresnel_mode == "roulette"
+                if pool.chosen == 1 and not torch.is_grad_enabled() and not drawn:
                     piece = PIECE_BYTES // torch.finfo(dtype).bits * 8
                 for at in range(0, len(rays_k), piece):
                     rays_p = rays_k if piece >= len(rays_k) else _rows(rays_k, at, at + piece)

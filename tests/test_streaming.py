@@ -255,3 +255,18 @@ def test_a_jittered_beam_streams_the_same_rays_and_keeps_one_in_each_cell():
     assert float((other.emit(torch.float64).origin - whole).abs().max()) > 0.5 * 4.0 / nx
     with pytest.raises(ValueError, match="jitter: expected true or false"):
         CollimatedSource([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], jitter=1)
+
+
+def test_the_fresnel_roulette_gives_the_same_rays_on_one_thread_and_on_several():
+    """A seeded roulette's draws follow the chunk, so a trace of a seed is the same whatever
+    the thread count (one thread traces in pieces only where nothing is drawn)."""
+    scene = load_scene(resolve_scene("achromat"))
+    scene.fresnel = True
+    for s in scene.sources:
+        s.set_count(12000)
+    with torch.no_grad():
+        one = trace(scene, dtype=torch.float64, threads=1)
+        two = trace(scene, dtype=torch.float64, threads=2)
+    assert one.stats["fresnel_reflected_rays"] > 0
+    assert one.stats["fresnel_reflected_rays"] == two.stats["fresnel_reflected_rays"]
+    assert torch.allclose(one.image, two.image, rtol=1e-12, atol=1e-18)
