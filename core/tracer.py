@@ -1,8 +1,12 @@
 """The bounce loop: every ray to its nearest element, that element's interaction, and the
 bookkeeping (media, power, paths, statistics) as tensors.
 
-The loop knows elements only through their interface (`core.elements`): it never asks
-what shape an element is. Statistics stay tensors until the end of the trace.
+Two loops give the same trace: `Tracer.run` compacts (finished rays dropped, each element
+tested only against the rays that may reach it: the CPU's), `Tracer.run_masked` masks
+(every ray kept in the chunk's arrays between its checks, so that the host never waits
+for the device inside a bounce: CUDA's). Both know elements only through their interface
+(`core.elements`): they never ask what shape an element is. Statistics stay tensors until
+the end of the trace.
 """
 import time
 from dataclasses import dataclass
