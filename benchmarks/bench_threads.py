@@ -11,7 +11,8 @@ round, as another user's job would. The cases:
   - the same with `GOMP_SPINCOUNT=10000` (idle threads spin less before they sleep);
   - one thread (`--threads 1`);
   - `--threads auto`, the default: a few elementwise operations timed with torch's threads
-    and with one before the first chunk and every 16 chunks, the faster kept.
+    and with one before the first chunk and every 16 chunks, that guess then checked on
+    the next two chunks (one on torch's threads, one on a single thread), the faster kept.
 """
 import argparse
 import json

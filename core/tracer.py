@@ -952,7 +952,8 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
     emitted = torch.zeros((), dtype=dtype, device=device)
     bounces = 0
     chunks = -(-(hi - lo) // chunk)
-    pool = _Threads(threads if device.type == "cpu" else None, min(chunk, hi - lo), dtype)  # (CPU threads: CPU traces)
+    pool = _Threads(threads if device.type == "cpu" else None, min(chunk, hi - lo), dtype,  # (CPU threads: CPU traces)
+                    trials=True)
     try:
         for k in range(chunks):
             first = lo + k * chunk
@@ -977,6 +978,7 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
                     rays_p = rays_k if piece >= len(rays_k) else _rows(rays_k, at, at + piece)
                     tracer.begin(rays_p, first + at)
                     bounces = max(bounces, tracer.run(rays_p, scene.max_bounces))
+            pool.after(k, stop - first)
             if progress is not None:
                 progress(stop - lo, hi - lo)
     finally:
@@ -1129,12 +1131,19 @@ class _Threads:
     torch's threads (n) and with one, twice each, and the chunks go on with the faster (one
     only where it is clearly faster: the cores are busy with other work, and torch's threads
     wait on each other). A few milliseconds each time. Only where a chunk's operations are
-    long enough to be split among threads (`PARALLEL` rays or more) and n > 1."""
+    long enough to be split among threads (`PARALLEL` rays or more) and n > 1.
+
+    With `trials` (a trace's chunks, `after` called after each): that first guess is then
+    checked on the chunks themselves, the probe's few operations being too short to see
+    another process's share of a core. After each guess, the next chunk runs on torch's
+    threads and the one after on one thread, each timed per ray, and the chunks go on with
+    the faster of the two until the next guess."""
 
     AGAIN = 16
     PARALLEL = 65536  # torch splits elementwise work among threads from 32,768 elements on
 
-    def __init__(self, threads, chunk=PARALLEL, dtype=torch.float32, probe=None):
+    def __init__(self, threads, chunk=PARALLEL, dtype=torch.float32, probe=None, trials=False,
+                 clock=time.perf_counter):
         self.n = torch.get_num_threads()
         if threads not in ("auto", None) and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
             raise ValueError(f"threads: expected 'auto', None or an integer >= 1, got {threads!r}")
@@ -1143,6 +1152,7 @@ class _Threads:
         self.chosen = self.fixed or self.n
         self.column = torch.ones(chunk, dtype=dtype) if self.auto and probe is None else None
         self.probe = probe or self._time
+        self.trials, self.clock, self.per_ray, self.started = trials and self.auto, clock, {}, None
         if self.fixed:
             torch.set_num_threads(self.fixed)
 
@@ -1155,12 +1165,29 @@ class _Threads:
         return time.perf_counter() - start
 
     def before(self, k):
-        if not self.auto or k % self.AGAIN:
+        if not self.auto:
             return
-        t_n = min(self.probe(self.n), self.probe(self.n))
-        t_1 = min(self.probe(1), self.probe(1))
-        self.chosen = 1 if t_1 < 0.9 * t_n else self.n
-        torch.set_num_threads(self.chosen)
+        phase = k % self.AGAIN
+        if phase == 0:
+            t_n = min(self.probe(self.n), self.probe(self.n))
+            t_1 = min(self.probe(1), self.probe(1))
+            self.chosen = 1 if t_1 < 0.9 * t_n else self.n
+            torch.set_num_threads(self.chosen)
+        elif self.trials and phase in (1, 2):  # the trials: torch's threads, then one
+            self.chosen = self.n if phase == 1 else 1
+            torch.set_num_threads(self.chosen)
+        self.started = self.clock()
+
+    def after(self, k, rays):
+        """Chunk k, of `rays` rays, is done: a trial's time per ray is kept, and after the
+        second trial the faster setting goes on."""
+        phase = k % self.AGAIN
+        if not self.trials or phase not in (1, 2):
+            return
+        self.per_ray[self.chosen] = (self.clock() - self.started) / max(rays, 1)
+        if phase == 2:
+            self.chosen = 1 if self.per_ray[1] < self.per_ray[self.n] else self.n
+            torch.set_num_threads(self.chosen)
 
     def close(self):
         if torch.get_num_threads() != self.n:
