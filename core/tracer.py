@@ -886,7 +886,8 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
     stay within it; with gradients the graph of every chunk is kept until backward).
     `progress(done, total)`: called after each chunk. `threads`: "auto" (the default)
     times a few operations with torch's threads and with one before the first chunk and
-    every 16 chunks (`_Threads`), and goes on with the faster: on a machine whose cores are
+    every 16 chunks (`_Threads`), checks that guess on the next two chunks (one on each
+    setting, timed per ray), and goes on with the faster: on a machine whose cores are
     busy with other work torch's threads wait on each other, one thread does not; an int:
     that many threads for this trace; None: torch's setting.
     The thread setting is restored afterwards. `dtype`: the trace's (default float32;
