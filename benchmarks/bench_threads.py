@@ -12,7 +12,8 @@ round, as another user's job would. The cases:
   - one thread (`--threads 1`);
   - `--threads auto`, the default: a few elementwise operations timed with torch's threads
     and with one before the first chunk and every 16 chunks, that guess then checked on
-    the next two chunks (one on torch's threads, one on a single thread), the faster kept.
+    the trace itself (a chunk on torch's threads, a piece of the next on a single thread),
+    the faster kept.
 """
 import argparse
 import json

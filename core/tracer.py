@@ -886,8 +886,8 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
     stay within it; with gradients the graph of every chunk is kept until backward).
     `progress(done, total)`: called after each chunk. `threads`: "auto" (the default)
     times a few operations with torch's threads and with one before the first chunk and
-    every 16 chunks (`_Threads`), checks that guess on the next two chunks (one on each
-    setting, timed per ray), and goes on with the faster: on a machine whose cores are
+    every 16 chunks (`_Threads`), checks that guess on the trace itself (a chunk on torch's
+    threads, a piece of the next on one, timed per ray), and goes on with the faster: on a machine whose cores are
     busy with other work torch's threads wait on each other, one thread does not; an int:
     that many threads for this trace; None: torch's setting.
     The thread setting is restored afterwards. `dtype`: the trace's (default float32;
@@ -971,15 +971,18 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
                 # core's cache (`PIECE_BYTES`); on several, each thread has its share of every
                 # column. Not under the Fresnel roulette, whose draws follow the chunk: a trace
                 # of a seed gives the same rays whatever the thread count.
-                piece = len(rays_k)
                 drawn = tracer.fresnel and tracer.fresnel_mode == "roulette"
-                if pool.chosen == 1 and not torch.is_grad_enabled() and not drawn:
-                    piece = PIECE_BYTES // torch.finfo(dtype).bits * 8
-                for at in range(0, len(rays_k), piece):
-                    rays_p = rays_k if piece >= len(rays_k) else _rows(rays_k, at, at + piece)
+                at = 0
+                while at < len(rays_k):  # (the thread count may change after a piece: `_Threads.done`)
+                    piece = len(rays_k) - at
+                    if pool.chosen == 1 and not torch.is_grad_enabled() and not drawn:
+                        piece = min(piece, PIECE_BYTES // torch.finfo(dtype).bits * 8)
+                    rays_p = rays_k if piece == len(rays_k) else _rows(rays_k, at, at + piece)
+                    pool.start()
                     tracer.begin(rays_p, first + at)
                     bounces = max(bounces, tracer.run(rays_p, scene.max_bounces))
-            pool.after(k, stop - first)
+                    pool.done(k, piece)
+                    at += piece
             if progress is not None:
                 progress(stop - lo, hi - lo)
     finally:
@@ -1134,11 +1137,12 @@ class _Threads:
     wait on each other). A few milliseconds each time. Only where a chunk's operations are
     long enough to be split among threads (`PARALLEL` rays or more) and n > 1.
 
-    With `trials` (a trace's chunks, `after` called after each): that first guess is then
-    checked on the chunks themselves, the probe's few operations being too short to see
-    another process's share of a core. After each guess, the next chunk runs on torch's
-    threads and the one after on one thread, each timed per ray, and the chunks go on with
-    the faster of the two until the next guess."""
+    With `trials` (a trace's chunks: `start` before and `done` after each piece of one):
+    that first guess is then checked on the trace itself, the probe's few operations being
+    too short to see another process's share of a core. After each guess, the next chunk
+    runs on torch's threads and the first piece of the one after (`PIECE_BYTES`) on one
+    thread, each timed per ray, and the trace goes on with the faster of the two until the
+    next guess."""
 
     AGAIN = 16
     PARALLEL = 65536  # torch splits elementwise work among threads from 32,768 elements on
@@ -1154,6 +1158,7 @@ class _Threads:
         self.column = torch.ones(chunk, dtype=dtype) if self.auto and probe is None else None
         self.probe = probe or self._time
         self.trials, self.clock, self.per_ray, self.started = trials and self.auto, clock, {}, None
+        self.decided = None  # the chunk whose trial decided last
         if self.fixed:
             torch.set_num_threads(self.fixed)
 
@@ -1177,17 +1182,21 @@ class _Threads:
         elif self.trials and phase in (1, 2):  # the trials: torch's threads, then one
             self.chosen = self.n if phase == 1 else 1
             torch.set_num_threads(self.chosen)
+
+    def start(self):
+        """A piece of a chunk starts (its clock, for the trials)."""
         self.started = self.clock()
 
-    def after(self, k, rays):
-        """Chunk k, of `rays` rays, is done: a trial's time per ray is kept, and after the
-        second trial the faster setting goes on."""
+    def done(self, k, rays):
+        """A piece of chunk k, of `rays` rays, is done: in a trial its time per ray is kept;
+        after the second trial's first piece the faster setting goes on."""
         phase = k % self.AGAIN
-        if not self.trials or phase not in (1, 2):
+        if not self.trials or phase not in (1, 2) or self.decided == k:
             return
         self.per_ray[self.chosen] = (self.clock() - self.started) / max(rays, 1)
         if phase == 2:
-            self.chosen = 1 if self.per_ray[1] < self.per_ray[self.n] else self.n
+            self.decided = k
+            self.chosen = 1 if self.per_ray[1] < self.per_ray.get(self.n, math.inf) else self.n
             torch.set_num_threads(self.chosen)
 
     def close(self):

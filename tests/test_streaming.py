@@ -177,9 +177,9 @@ def test_auto_threads_keep_torchs_count_unless_one_is_clearly_faster(two_threads
 
 def test_auto_threads_check_the_probes_guess_on_the_chunks_themselves(two_threads):
     """With trials (a trace's chunks): after the probe's guess, one chunk on torch's threads
-    and one on a single thread are timed per ray, and the faster goes on until the next
-    guess; the probe alone (a 5 % gain for n threads) would have kept n threads on a machine
-    where the chunks run twice as fast on one."""
+    and the first piece of the next on a single thread are timed per ray, and the faster
+    goes on until the next guess; the probe alone (a 5 % gain for n threads) would have
+    kept n threads on a machine where the chunks run twice as fast on one."""
     n = torch.get_num_threads()
     now = {"t": 0.0}
     cost = {"busy": True}
@@ -191,20 +191,25 @@ def test_auto_threads_check_the_probes_guess_on_the_chunks_themselves(two_thread
         return now["t"]
 
     pool = tracer_module._Threads("auto", 131072, torch.float32, probe, trials=True, clock=clock)
-    plan = []
+    plan, pieces = [], []  # the threads each chunk started with, and those of its last piece
     for k in range(40):
         cost["busy"] = k < 20  # busy for the first 20 chunks, quiet after
         pool.before(k)
         threads = torch.get_num_threads()
         plan.append(threads)
-        per_ray = (2.0 if threads == n else 1.0) if cost["busy"] else (0.6 if threads == n else 1.0)
-        now["t"] += per_ray * 1000
-        pool.after(k, 1000)
+        for piece in (250, 750):  # two pieces of each chunk: the trial decides after the first
+            pool.start()
+            per_ray = (2.0 if threads == n else 1.0) if cost["busy"] else (0.6 if threads == n else 1.0)
+            now["t"] += per_ray * piece
+            pool.done(k, piece)
+            threads = torch.get_num_threads()
+        pieces.append(threads)
     assert plan[0] == n and plan[1] == n and plan[2] == 1  # the guess, then the two trials
     assert set(plan[3:16]) == {1}  # busy: one thread was twice as fast
     assert plan[16:19] == [n, n, 1]  # the next guess and trials (the last one still busy)
     assert set(plan[19:32]) == {1}
     assert plan[32:35] == [n, n, 1] and set(plan[35:]) == {n}  # quiet: n threads won the trial
+    assert pieces[2] == 1 and pieces[34] == n  # decided after the trial chunk's first piece
     pool.close()
     assert torch.get_num_threads() == n
 
