@@ -56,7 +56,7 @@ from core.elements import Lens, paraxial  # noqa: E402
 from core.ray import Rays  # noqa: E402
 from core.scene import Scene  # noqa: E402
 from core.tracer import CHUNK, trace  # noqa: E402
-from peer import Peer  # noqa: E402  (benchmarks/, the script's folder)
+from peer import Peer, rounds  # noqa: E402  (benchmarks/, the script's folder)
 
 # Lens() reads float(...) of its sag at the rim from a radius that may require grad.
 warnings.filterwarnings("ignore", message="Converting a tensor with requires_grad=True to a scalar")
@@ -224,24 +224,6 @@ class Optiland(Peer):
 
 
 # --------------------------------------------------------------------------- timing
-def rounds(cases, repeats):
-    """Best time of each case (a dict of name -> function returning its own seconds or
-    None to be timed here), the cases taken in turn, one call each per round, after a
-    warm-up round. Each case starts after a rest of `REST` seconds: the worker threads of
-    the case before (torch's OpenMP pool, numpy's OpenBLAS in optiland's process) spin
-    for a while after their last task, and would take the cores from the next case."""
-    best = {name: math.inf for name in cases}
-    for r in range(repeats + 1):
-        for name, fn in cases.items():
-            time.sleep(REST)
-            start = time.perf_counter()
-            own = fn()
-            elapsed = own if own is not None else time.perf_counter() - start
-            if r:
-                best[name] = min(best[name], elapsed)
-    return best
-
-
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rays", type=int, default=1_000_000)
@@ -320,7 +302,7 @@ def main():
         if peer is not None:
             cases["optiland trace_generic"] = lambda: peer.ask({"do": "generic"})["seconds"]
             cases["optiland bare trace (RealRays, record=False)"] = lambda: peer.ask({"do": "bare"})["seconds"]
-        best = rounds(cases, args.repeats)
+        best = rounds(cases, args.repeats, REST)
         report["seconds"] = best
         report["gradients"] = {str(k).replace("torch.", ""): dict(loss=v[0], d_loss_d_radius=v[1], detected=v[2])
                                for k, v in grads.items()}

@@ -37,7 +37,6 @@ hit the same primitive (or both miss), and of those, with t within 1e-4 relative
 """
 import argparse
 import json
-import math
 import os
 import sys
 import tempfile
@@ -66,7 +65,7 @@ from core import Mesh, Rays  # noqa: E402
 from core.accel import embree_available  # noqa: E402
 from core.geometry import icosphere  # noqa: E402
 from bench_mesh import render_scene  # noqa: E402
-from peer import Peer  # noqa: E402  (benchmarks/, the script's folder)
+from peer import Peer, rounds  # noqa: E402  (benchmarks/, the script's folder)
 
 REST = 0.2  # seconds between cases: worker threads of the case before stop spinning
 
@@ -198,21 +197,6 @@ def render_case(n_side):
     return v, f, rays[:, 0].float().contiguous(), rays[:, 1].float().contiguous()
 
 
-def rounds(cases, repeats):
-    """Best time of each case (name -> function returning its own seconds, or None to be
-    timed here), the cases in turn, one call each per round, after a warm-up round."""
-    best = {name: math.inf for name in cases}
-    for r in range(repeats + 1):
-        for name, fn in cases.items():
-            time.sleep(REST)
-            start = time.perf_counter()
-            own = fn()
-            elapsed = own if own is not None else time.perf_counter() - start
-            if r:
-                best[name] = min(best[name], elapsed)
-    return best
-
-
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--mitsuba-python", default=None, help="an interpreter with mitsuba 3.9.1 installed")
@@ -279,7 +263,7 @@ def main():
                                     ("backward", "forward + backward")):
                     fns[(name, label, "mitsuba")] = (lambda what=what, name=name:
                                                      peer.ask(dict(do=what, case=name))["seconds"])
-        best = rounds(fns, max(1, args.rounds))
+        best = rounds(fns, max(1, args.rounds), REST)
 
         print(f"\n| case | pass | project | project rays/s | Mitsuba 3.9.1 llvm_ad_rgb | Mitsuba rays/s | project / Mitsuba |")
         print("|---|---|---|---|---|---|---|")

@@ -1,10 +1,31 @@
 """A peer program (optiland, odak, Mitsuba) in its own interpreter, for the benchmarks that
 compare against it in one run: the child script is written to `workdir`, started with the
 peer's Python, and answers one JSON order per line on stdin with one JSON line on stdout
-(its stderr goes to a log, quoted when the child ends early). `{"do": "quit"}` ends it."""
+(its stderr goes to a log, quoted when the child ends early). `{"do": "quit"}` ends it.
+`rounds`: the cases of such a comparison timed in turn."""
 import json
+import math
 import os
 import subprocess
+import time
+
+
+def rounds(cases, repeats, rest):
+    """Best time of each case (a dict of name -> function returning its own seconds or
+    None to be timed here), the cases taken in turn, one call each per round, after a
+    warm-up round. Each case starts after a rest of `rest` seconds: the worker threads of
+    the case before (torch's OpenMP pool, numpy's or drjit's in the peer's process) spin
+    for a while after their last task, and would take the cores from the next case."""
+    best = {name: math.inf for name in cases}
+    for r in range(repeats + 1):
+        for name, fn in cases.items():
+            time.sleep(rest)
+            start = time.perf_counter()
+            own = fn()
+            elapsed = own if own is not None else time.perf_counter() - start
+            if r:
+                best[name] = min(best[name], elapsed)
+    return best
 
 
 class Peer:
