@@ -21,30 +21,16 @@ import torch  # noqa: E402
 
 from core import tracer as tracer_module  # noqa: E402
 from core.scene_file import load_scene  # noqa: E402
-from core.syncs import CountSyncs  # noqa: E402
+from core.syncs import counting  # noqa: E402
 
 SCENES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "odak_blender", "scenes")
 
 
 def counted(scene, masked):
     """(host reads inside the loop over the trace, bounces)."""
-    name = "run_masked" if masked else "run"
-    original = getattr(tracer_module.Tracer, name)
-    reads = []
-
-    def run(self, rays, max_bounces):
-        with CountSyncs() as syncs:
-            out = original(self, rays, max_bounces)
-        reads.append(syncs.count)
-        return out
-
-    setattr(tracer_module.Tracer, name, run)
-    try:
-        with torch.no_grad():
-            result = tracer_module.trace(scene, dtype=torch.float64, masked=masked)
-    finally:
-        setattr(tracer_module.Tracer, name, original)
-    return sum(reads), result.stats["bounces"]
+    with counting(tracer_module.Tracer, "run_masked" if masked else "run") as calls, torch.no_grad():
+        result = tracer_module.trace(scene, dtype=torch.float64, masked=masked)
+    return sum(c.count for c in calls), result.stats["bounces"]
 
 
 def main():

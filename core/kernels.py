@@ -88,7 +88,9 @@ def host_float(value):
     if not isinstance(value, torch.Tensor):
         return float(value)
     out = host_value(value)
-    return float(out if not isinstance(out, list) else out[0] if len(out) == 1 else value)
+    if isinstance(out, list):  # (one element in a 1-d tensor; more is a ValueError, as float() gives)
+        (out,) = out
+    return float(out)
 
 
 def pick_rows(tensor, rows):

@@ -12,9 +12,14 @@ loop never waits for the device" can be tested on a CPU:
 
     with CountSyncs() as syncs:
         ...
-    syncs.count, syncs.calls  # how many, and which (op name, with a short stack)
+    syncs.count, syncs.names  # how many, and which
+
+`counting(owner, name)` counts inside each call of one method or function (say
+`core.tracer.Tracer.run_masked`, the bounce loop) while the rest of the program runs.
 """
+import functools
 from collections import Counter
+from contextlib import contextmanager
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
@@ -58,3 +63,25 @@ class CountSyncs(TorchDispatchMode):
                           for f in traceback.extract_stack()[:-1] if "/core/" in f.filename and "syncs.py" not in f.filename]
                 self.stacks.append((func.overloadpacket.__name__, frames[-4:]))
         return func(*args, **kwargs)
+
+
+@contextmanager
+def counting(owner, name, keep_stacks=False):
+    """`with counting(Tracer, "run_masked") as calls:` `owner.name` (a method or a module's
+    function) is replaced for the duration by a wrapper that counts the host
+    synchronisations inside each call; `calls` lists each call's `CountSyncs`."""
+    original = getattr(owner, name)
+    calls = []
+
+    @functools.wraps(original)
+    def counted(*args, **kwargs):
+        with CountSyncs(keep_stacks) as syncs:
+            out = original(*args, **kwargs)
+        calls.append(syncs)
+        return out
+
+    setattr(owner, name, counted)
+    try:
+        yield calls
+    finally:
+        setattr(owner, name, original)

@@ -20,7 +20,7 @@ import warnings
 
 from . import kernels, materials
 from .interactions import Interaction
-from .ray import Rays
+from .ray import Hit, Rays
 
 ACCOUNTS = ("detected", "absorbed", "escaped", "lost", "reflected")  # reflected: Fresnel's R under fresnel_mode "weight"
 SPECTRAL_MAX = 64  # up to this many distinct wavelengths get a detector image each
@@ -37,7 +37,7 @@ CHUNK = 131072
 # against 0.442 / 0.568 / 0.504 / 0.607 s without. On two threads there is no gain (0.30
 # against 0.30 s), and float32 on one thread gains 5 % at most.
 PIECE_BYTES = 262144
-# The masked loop (`Tracer.run_masked`, CUDA's) asks whether any ray is still in flight
+# The masked loop (`Tracer.run_masked`, CUDA's) reads which rays are still in flight
 # once every this many bounces: one host read per SYNC_EVERY bounces, none inside them.
 SYNC_EVERY = 4
 COMPACT_BELOW = 0.75  # ... and drops the finished rays where at most this fraction is left
@@ -443,7 +443,7 @@ class Tracer:
         active ones), kept with their mask and picked after the trace."""
         if self.keeps is None:
             return
-        if self.kept_rows is not None and rows.numel() == self.ids.numel():
+        if self.masked:  # (`rows` are all the rays; kept_rows is set where `keeps` is)
             mask = self.active if mask is None else mask
             k = self.kept_rows  # (their rows now; `kept_valid`: still in the arrays, see `run_masked`)
             ids = self.ids.index_select(0, k)
@@ -632,8 +632,6 @@ class Tracer:
             closer = t < best
             best, which = torch.where(closer, t, best), torch.where(closer, k, which)
             hits.append(hit)
-        from .ray import Hit
-
         t = torch.full((m,), float("inf"), dtype=rays.dtype, device=rays.device)
         point, normal = rays.origin, -rays.direction
         front = torch.zeros(m, dtype=torch.bool, device=rays.device)
@@ -826,8 +824,6 @@ def _put(tensor, rows, values, name, bounce):
 def _gather(rays, which, hits, counts):
     """One hit record over all rays from the elements' own (`hits[k] = (rows, hit)`;
     `counts[k]`: the rays whose nearest hit is element k's)."""
-    from .ray import Hit
-
     winners = [k for k in range(len(hits)) if hits[k][1] is not None and counts[k]]
     if len(winners) == 1 and hits[winners[0]][0] is None:
         return hits[winners[0]][1]  # one element has every hit: its record is the answer (misses are misses there)

@@ -17,7 +17,7 @@ from core.scene import Scene, trace
 from core.scene_file import load_scene
 from core.sources import CollimatedSource, ConeSource, PointSource
 from core.surfaces import Plane, Sphere
-from core.syncs import CountSyncs
+from core.syncs import CountSyncs, counting
 
 SCENES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "odak_blender", "scenes")
 SAME = ("rays", "chunk", "emitted_power", "detected_power", "absorbed_power", "escaped_power", "lost_power",
@@ -146,19 +146,8 @@ def test_masked_gradients_equal_compacting_loop():
 
 def count_bounce_syncs(scene, **kw):
     """The host synchronisations inside `Tracer.run_masked` over one trace."""
-    counted, original = [], tracer_module.Tracer.run_masked
-
-    def run(self, rays, max_bounces):
-        with CountSyncs(keep_stacks=True) as syncs:
-            out = original(self, rays, max_bounces)
-        counted.append(syncs)
-        return out
-
-    tracer_module.Tracer.run_masked = run
-    try:
+    with counting(tracer_module.Tracer, "run_masked", keep_stacks=True) as counted:
         result = trace(scene, masked=True, **kw)
-    finally:
-        tracer_module.Tracer.run_masked = original
     return result, counted
 
 
@@ -183,22 +172,10 @@ def test_masked_loop_reads_the_device_once_every_few_bounces():
 def test_compacting_loop_reads_the_device_every_bounce():
     """The counter sees what the masked loop avoids: the compacting loop reads its masks
     in every bounce (the figure the masked loop is measured against)."""
-    original = tracer_module.Tracer.run
-    counted = []
-
-    def run(self, rays, max_bounces):
-        with CountSyncs() as syncs:
-            out = original(self, rays, max_bounces)
-        counted.append((syncs.count, out))
-        return out
-
-    tracer_module.Tracer.run = run
-    try:
-        trace(bench(), dtype=torch.float64, masked=False)
-    finally:
-        tracer_module.Tracer.run = original
-    count, bounces = counted[0]
-    assert count > 10 * bounces
+    with counting(tracer_module.Tracer, "run") as counted:
+        result = trace(bench(), dtype=torch.float64, masked=False)
+    assert len(counted) == 1
+    assert counted[0].count > 10 * result.stats["bounces"]
 
 
 def test_count_syncs_sees_each_kind_of_read():
