@@ -2,7 +2,7 @@
 `Scene.ray_intersect` (variant `llvm_ad_rgb`) on the same triangles and rays, in one run.
 
     python benchmarks/bench_mitsuba.py [--mitsuba-python /tmp/mitsuba-venv/bin/python]
-                                       [--threads 1|all] [--rounds 3] [--quick] [--json FILE]
+                                       [--threads 1|all] [--rounds 3] [--calls 1] [--quick] [--json FILE]
 
 Mitsuba runs in its own interpreter (`--mitsuba-python`: a venv with mitsuba 3.9.1, which
 brings drjit 1.5.0; nothing is installed here) as a subprocess that waits for orders on
@@ -27,10 +27,10 @@ Acceleration structures are built before the timing on both sides, the rays made
 
 `--threads 1` (the default) pins the whole process, and so Mitsuba's subprocess, to one
 CPU before torch is imported (every later thread inherits the mask), and sets
-`torch.set_num_threads(1)` and `dr.set_thread_count(1)`: a per-core figure. (The project's
-Embree query still splits the rays over `os.cpu_count()` Python threads; on one CPU they
-take turns.) `--threads all`: no pinning, each library's default thread count.
-Each case is taken once per round, the cases in turn, after a warm-up round (Mitsuba's
+`torch.set_num_threads(1)` and `dr.set_thread_count(1)`: a per-core figure (the project's
+Embree query then runs on one thread: `core.accel.embree.cpus()`). `--threads all`: no
+pinning, each library's default thread count. Each case is taken `--calls` times in a row
+per round, the cases in turn with a rest before each, after a warm-up round (Mitsuba's
 kernels are compiled then), the best of `--rounds` kept: read the ratios (project time /
 Mitsuba time, < 1: the project is faster). Agreement: the fraction of rays on which both
 hit the same primitive (or both miss), and of those, with t within 1e-4 relative.
@@ -202,6 +202,7 @@ def main():
     parser.add_argument("--mitsuba-python", default=None, help="an interpreter with mitsuba 3.9.1 installed")
     parser.add_argument("--threads", default="1", choices=["1", "all"], help="one pinned CPU (default) or all")
     parser.add_argument("--rounds", type=int, default=3, help="timed rounds (after one warm-up round)")
+    parser.add_argument("--calls", type=int, default=1, help="calls of each case in a row per round (best kept)")
     parser.add_argument("--quick", action="store_true", help="100,000 icosphere rays, a 200 x 200 render grid")
     parser.add_argument("--json", default=None, help="write the figures to this file")
     args = parser.parse_args()
@@ -209,7 +210,7 @@ def main():
         torch.set_num_threads(1)
     threads = torch.get_num_threads()
     report = dict(torch=torch.__version__, torch_threads=threads, pinned_cpu=PINNED, cpus=os.cpu_count(),
-                  load_average_start=os.getloadavg(), rounds=args.rounds, cases={})
+                  load_average_start=os.getloadavg(), rounds=args.rounds, calls=args.calls, cases={})
     print(f"torch {torch.__version__}, {threads} torch threads, "
           f"{'pinned to CPU %d' % PINNED if PINNED is not None else 'all CPUs'} of {os.cpu_count()}, "
           f"Embree {'available' if embree_available() else 'missing'}; load average {os.getloadavg()[0]:.2f}", flush=True)
@@ -263,7 +264,7 @@ def main():
                                     ("backward", "forward + backward")):
                     fns[(name, label, "mitsuba")] = (lambda what=what, name=name:
                                                      peer.ask(dict(do=what, case=name))["seconds"])
-        best = rounds(fns, max(1, args.rounds), REST)
+        best = rounds(fns, max(1, args.rounds), REST, max(1, args.calls))
 
         print(f"\n| case | pass | project | project rays/s | Mitsuba 3.9.1 llvm_ad_rgb | Mitsuba rays/s | project / Mitsuba |")
         print("|---|---|---|---|---|---|---|")

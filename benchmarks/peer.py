@@ -10,21 +10,24 @@ import subprocess
 import time
 
 
-def rounds(cases, repeats, rest):
+def rounds(cases, repeats, rest, calls=1):
     """Best time of each case (a dict of name -> function returning its own seconds or
-    None to be timed here), the cases taken in turn, one call each per round, after a
-    warm-up round. Each case starts after a rest of `rest` seconds: the worker threads of
-    the case before (torch's OpenMP pool, numpy's or drjit's in the peer's process) spin
-    for a while after their last task, and would take the cores from the next case."""
+    None to be timed here), the cases taken in turn, `calls` calls each per round (one
+    after the other), after a warm-up round. Each case starts after a rest of `rest`
+    seconds: the worker threads of the case before (torch's OpenMP pool, numpy's or
+    drjit's in the peer's process) spin for a while after their last task, and would
+    take the cores from the next case. (A CPU that has rested also runs its first tens of
+    milliseconds slower: `calls` > 1 times a case once it is going.)"""
     best = {name: math.inf for name in cases}
     for r in range(repeats + 1):
         for name, fn in cases.items():
             time.sleep(rest)
-            start = time.perf_counter()
-            own = fn()
-            elapsed = own if own is not None else time.perf_counter() - start
-            if r:
-                best[name] = min(best[name], elapsed)
+            for _ in range(calls):
+                start = time.perf_counter()
+                own = fn()
+                elapsed = own if own is not None else time.perf_counter() - start
+                if r:
+                    best[name] = min(best[name], elapsed)
     return best
 
 

@@ -14,9 +14,11 @@ a vertex with it, or by the exact torch search.
 import os
 from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
 import torch
 
 from .. import kernels
+from . import packets
 from .bvh import update_best
 
 try:  # Embree is optional: without it (or off the CPU) the torch search is used.
@@ -38,6 +40,17 @@ def embree_available():
 
 
 _POOL = None
+
+
+def cpus():
+    """The threads a query uses by default: the CPUs this process may run on
+    (`os.sched_getaffinity`), at most torch's thread count (so a trace's thread choice,
+    `core.tracer`, holds for the mesh search too)."""
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not on Linux
+        usable = os.cpu_count() or 1
+    return max(1, min(usable, torch.get_num_threads()))
 
 
 def _pool():
@@ -80,21 +93,37 @@ class EmbreeIndex:
     def __init__(self, vertices, faces=None):
         if not embree_available():
             raise RuntimeError("Embree is not available: pip install embreex")
-        import numpy as np
-
-        self.scene = _embree_scene.EmbreeScene(robust=True)
         v = vertices.detach().to("cpu", torch.float32)
         self.scale = kernels.largest_finite(v)
         if faces is None:
-            soup = v.reshape(-1, 3, 3).contiguous().numpy()
-            self.count = soup.shape[0]
-            self._geometry = _embree_mesh.TriangleMesh(self.scene, soup)
+            self._arrays = (v.reshape(-1, 3, 3).contiguous().numpy(), None)
+            self.count = self._arrays[0].shape[0]
         else:
-            f = faces.detach().to("cpu", torch.int32).contiguous().numpy()
-            self.count = f.shape[0]
-            self._geometry = _embree_mesh.TriangleMesh(self.scene, v.contiguous().numpy(), f)
-        one = np.zeros((1, 3), np.float32)
-        self.scene.run(one, one + np.float32([0, 0, 1]), output=1)
+            self._arrays = (v.contiguous().numpy(), faces.detach().to("cpu", torch.int32).contiguous().numpy())
+            self.count = self._arrays[1].shape[0]
+        self._scene = None
+        # Embree asked 16 rays at a time (core.accel.packets) where numba is; embreex's
+        # own scene (`scene`) is then built only if something asks for it.
+        self.packets = None
+        if packets.available():
+            vv, ff = self._arrays
+            if ff is None:
+                vv, ff = vv.reshape(-1, 3), np.arange(3 * self.count, dtype=np.uint32).reshape(-1, 3)
+            self.packets = packets.PacketScene(vv, ff)
+        else:
+            self.scene
+
+    @property
+    def scene(self):
+        """embreex's scene of the same triangles (its one-ray query), built on first use."""
+        if self._scene is None:
+            scene = _embree_scene.EmbreeScene(robust=True)
+            vv, ff = self._arrays
+            self._geometry = _embree_mesh.TriangleMesh(scene, vv) if ff is None else _embree_mesh.TriangleMesh(scene, vv, ff)
+            one = np.zeros((1, 3), np.float32)
+            scene.run(one, one + np.float32([0, 0, 1]), output=1)  # Embree builds its hierarchy here
+            self._scene = scene
+        return self._scene
 
     def query(self, origin, direction, jitter=True, threads=None, distances=True):
         """Nearest hit per ray (float32), the rays split over threads.
@@ -112,6 +141,9 @@ class EmbreeIndex:
         bounds = list(range(0, m, QUERY_CHUNK)) + [m]
         spans = list(zip(bounds[:-1], bounds[1:]))
 
+        if self.packets is not None:
+            return self._packet_query(o, d, jitter, threads, distances, prim, t)
+
         def work(part):
             for lo, hi in part:
                 oo, dd = o[lo:hi], d[lo:hi].contiguous()
@@ -123,7 +155,7 @@ class EmbreeIndex:
                 prim[lo:hi] = torch.from_numpy(out["primID"])
                 t[lo:hi] = torch.from_numpy(out["tfar"])
 
-        threads = max(1, min(threads or (os.cpu_count() or 1), len(spans)))
+        threads = max(1, min(threads or cpus(), len(spans)))
         if threads == 1:
             work(spans)
         else:
@@ -131,6 +163,43 @@ class EmbreeIndex:
         if not distances:
             return prim
         return prim, t.masked_fill_(prim < 0, float("inf"))
+
+    def _packet_query(self, o, d, jitter, threads, distances, prim, t):
+        on, dn, pn = o.numpy(), d.contiguous().numpy(), prim.numpy()
+        tn = t.numpy() if distances else None
+        shift = JITTER if jitter else 0.0
+        self._split(on, dn, threads, lambda oo, dd, order, limits, sl: self.packets.query(
+            oo, dd, order, limits, pn[sl], None if tn is None else tn[sl], shift, self.scale))
+        return (prim, t) if distances else prim
+
+    def _split(self, o, d, threads, work):
+        """`work(origin, direction, order, limits, rows)` over the rays in one share per
+        thread: in the packets' order where they sort the rays (each share a run of that
+        order, on all the arrays), else a contiguous slice `rows` of the arrays."""
+        m = o.shape[0]
+        order, limits = self.packets.plan(o, d)
+        threads = max(1, min(threads or cpus(), -(-m // QUERY_CHUNK)))
+        bounds = [m * k // threads for k in range(threads + 1)]
+        none = np.empty(0, np.int64)
+
+        def share(k):
+            lo, hi = bounds[k], bounds[k + 1]
+            if order is None:
+                work(o[lo:hi], d[lo:hi], none, limits, slice(lo, hi))
+            else:
+                work(o, d, order[lo:hi], limits, slice(None))
+        if threads == 1:
+            share(0)
+        else:
+            list(_pool().map(share, range(threads)))
+
+    def intersect(self, origin, direction, faces, margin, out):
+        """Embree's face per ray and the second phase's check in one pass (`packets`):
+        fills `out` = (index, t, point, normal, mask, front, unsure), numpy arrays;
+        `faces` is `packets.face_rows` of the mesh in the rays' dtype."""
+        o, d, rows = origin.contiguous().numpy(), direction.contiguous().numpy(), faces.numpy()
+        self._split(o, d, None, lambda oo, dd, order, limits, sl: self.packets.intersect(
+            oo, dd, order, limits, rows, margin, self.scale, JITTER, [x[sl] for x in out]))
 
     def _jitter(self, o, d):
         """The query's start points `o` moved sideways (see the class notes), float32."""

@@ -35,9 +35,11 @@ import torch
 from .. import _checks, kernels
 from ..accel.bvh import TorchBVH, brute_force_search
 from ..accel.embree import EmbreeIndex, embree_available, settle
+from ..accel import packets
+from ..accel.packets import face_rows
 from ..ray import Hit, Rays
 from .base import Surface, Tessellation
-from .triangles import face_table, second_phase
+from .triangles import CHECK_MARGIN, face_table, second_phase
 
 BACKENDS = ("auto", "embree", "torch", "exhaustive")
 
@@ -248,6 +250,8 @@ class Mesh(Surface):
         vertices = self.vertices.to(dtype)
         backend = _backend(self.backend if backend is None else backend, self.device)
         origin, direction = rays.origin.detach(), rays.direction.detach()
+        if backend == "embree" and self.embree().packets is not None:
+            return self._fused(rays, self.embree(), vertices, out)
         with torch.no_grad():
             if backend == "exhaustive":
                 index = brute_force_search(origin, direction, self.triangles.detach().to(dtype))
@@ -270,6 +274,83 @@ class Mesh(Surface):
                     getattr(hit, n).index_put_((rows,), getattr(again, n))
         return hit
 
+
+
+    def _fused(self, rays, index, vertices, out):
+        """`_intersect` by Embree's packets with the second phase in the same compiled
+        pass (`core.accel.packets`; with gradients through `_FusedHit`). The hits it is
+        unsure of are judged by the kernel, and those the kernel rejects are settled as
+        in `_intersect`."""
+        dtype = rays.dtype
+        origin, direction = rays.origin, rays.direction
+        if torch.is_grad_enabled() and (origin.requires_grad or direction.requires_grad or vertices.requires_grad):
+            *fields, unsure = _FusedHit.apply(origin, direction, vertices, self, index)
+            hit, graded = Hit(*fields), True
+        else:
+            hit, unsure = _fused_forward(self, index, origin.detach(), direction.detach(), dtype, out)
+            graded = False
+        rows = unsure.nonzero().squeeze(1)
+        if rows.numel():
+            o, d = origin.detach()[rows], direction.detach()[rows]
+            tri = vertices.detach()[self.faces[hit.index[rows]]]
+            _, bary, ok = kernels.triangle_intersect(o, d, tri[:, 0], tri[:, 1], tri[:, 2])
+            hit.mask.index_put_((rows,), ok)
+            rows, near = rows[~ok], (bary >= 0).all(-1)[~ok]
+        if rows.numel():
+            with torch.no_grad():
+                settled = settle(self, origin.detach()[rows], direction.detach()[rows], hit.index[rows], near)
+            again = second_phase(rays.select(rows), self, vertices, settled)
+            names = ("t", "point", "normal", "mask", "front", "index")
+            if graded:
+                hit = Hit(*(getattr(hit, n).index_put((rows,), getattr(again, n)) for n in names))
+            else:
+                for n in names:
+                    getattr(hit, n).index_put_((rows,), getattr(again, n))
+        return hit
+
+
+def _fused_forward(mesh, index, origin, direction, dtype, out=None):
+    """The hit record by `EmbreeIndex.intersect` (no gradients) and the `unsure` mask;
+    points and normals are written into `out [m, 2, 3]` when it is given."""
+    m = origin.shape[0]
+    if out is None:
+        out = torch.empty(m, 2, 3, dtype=dtype)
+    hit = Hit(torch.empty(m, dtype=dtype), out[:, 0], out[:, 1], torch.empty(m, dtype=torch.bool),
+              torch.empty(m, dtype=torch.bool), torch.empty(m, dtype=torch.long))
+    unsure = torch.empty(m, dtype=torch.bool)
+    arrays = [x.numpy() for x in (hit.index, hit.t, hit.point, hit.normal, hit.mask, hit.front, unsure)]
+    rows = mesh._cached(("rows", dtype), lambda: face_rows(*mesh.face_table(dtype)))
+    index.intersect(origin, direction, rows, CHECK_MARGIN, arrays)
+    return hit, unsure
+
+
+class _FusedHit(torch.autograd.Function):
+    """The fused search and second phase with gradients: the forward pass is
+    `_fused_forward`, the backward pass `core.accel.packets._backward` (the derivatives
+    of t, point and unit normal with respect to origins, directions and vertices, in
+    closed form, added up per vertex in one compiled loop)."""
+
+    @staticmethod
+    def forward(ctx, origin, direction, vertices, mesh, index):
+        hit, unsure = _fused_forward(mesh, index, origin.detach(), direction.detach(), origin.dtype)
+        ctx.mark_non_differentiable(hit.mask, hit.front, hit.index, unsure)
+        ctx.save_for_backward(origin.detach(), direction.detach(), vertices.detach(), hit.t)
+        ctx.faces, ctx.index = mesh.faces, hit.index.clone()
+        return hit.t, hit.point, hit.normal, hit.mask, hit.front, hit.index, unsure
+
+    @staticmethod
+    def backward(ctx, gt, gp, gn, *_):
+        origin, direction, vertices, t = ctx.saved_tensors
+        gt, gp, gn = (torch.zeros_like(x) if g is None else g.contiguous()
+                      for g, x in zip((gt, gp, gn), (t, origin, origin)))
+        need_o, need_d, need_v = ctx.needs_input_grad[:3]
+        go = torch.zeros_like(origin) if need_o else origin.new_empty(0, 3)
+        gd = torch.zeros_like(direction) if need_d else direction.new_empty(0, 3)
+        gv = torch.zeros_like(vertices)
+        packets.backward(origin.contiguous().numpy(), direction.contiguous().numpy(), vertices.contiguous().numpy(),
+                         ctx.faces.numpy(), ctx.index.numpy(), t.numpy(), gt.numpy(), gp.numpy(), gn.numpy(),
+                         go.numpy(), gd.numpy(), gv.numpy())
+        return (go if need_o else None), (gd if need_d else None), (gv if need_v else None), None, None
 
 
 class Triangles(Mesh):

@@ -1,0 +1,494 @@
+"""Embree's packet queries from a compiled loop, with the second phase's check fused in.
+
+The `embreex` package ships Intel Embree 4 but binds only its one-ray query, called ray
+by ray from Cython, after which the candidates are checked in torch. Here the same
+library is called directly: its scene is built through `ctypes` and queried with
+`rtcIntersect16` (16 rays per call) from a loop compiled by numba, which also moves each
+ray sideways (`embree.JITTER`) before the query and, after it, computes the hit on the
+chosen face in the caller's precision and whether it is clearly inside and in front (the
+second phase's check), in the same pass over the rays.
+
+Embree traces a packet either ray by ray ("incoherent", right for rays going everywhere)
+or together down its hierarchy ("coherent", 3 to 4 times faster for camera rays or a
+beam, twice as slow for scattered rays). Each packet picks, from its own rays: coherent
+when its directions lie within `COHERENT_ANGLE` of the first one's and its start points
+within `COHERENT_SPREAD` of the mesh's size (benchmarks/bench_mitsuba.py, `--sweep`).
+
+Everything here is optional: without numba (or where Embree's library file cannot be
+found next to embreex) `available()` is False and `core.accel.embree` queries through
+embreex as before.
+"""
+import ctypes
+import glob
+import os
+
+import numpy as np
+import torch
+
+try:  # pragma: no cover - depends on the environment
+    import embreex
+    import llvmlite.binding as _llvm
+    import numba
+    from numba import types as _nt
+except ImportError:  # pragma: no cover
+    numba = None
+
+# A packet is traced together ("coherent") when its unit directions lie within
+# COHERENT_ANGLE of its first ray's and its start points within COHERENT_SPREAD (a
+# fraction of the mesh's largest extent) of the first ray's, and both within
+# COHERENT_WIDTH of a line (a row of camera rays; rays scattered in a cone gain from
+# being traced together only below about 0.02: benchmarks/bench_packets.py).
+COHERENT_ANGLE = 0.1
+COHERENT_SPREAD = 0.1
+COHERENT_WIDTH = 0.02
+
+WIDTH = 16  # rays per packet (rtcIntersect16)
+# Fewer rays than this are traced as they come (sorting them would cost more than it saves).
+SORT_BELOW = 1 << 16
+# The words of an RTCRayHit16 (Embree 4, rtcore_ray.h), each WIDTH wide: the ray
+# org_x org_y org_z tnear dir_x dir_y dir_z time tfar mask id flags, then the hit
+# Ng_x Ng_y Ng_z u v primID geomID instID[1] instPrimID[1].
+_TFAR, _MASK, _ID, _FLAGS, _PRIM, _GEOM = 8, 9, 10, 11, 17, 18
+_WORDS = 21
+_INVALID = 0xFFFFFFFF
+
+_lib = None
+
+
+def _library_path():
+    """Embree's shared library as shipped by embreex (next to it, as auditwheel or
+    delocate put it), or None."""
+    base = os.path.dirname(os.path.abspath(embreex.__file__))
+    for pattern in ("../embreex.libs/libembree4*", ".dylibs/libembree4*", "../embreex.libs/embree4*.dll",
+                    "libembree4*", "embree4*.dll"):
+        found = sorted(glob.glob(os.path.join(base, pattern)))
+        if found:
+            return found[0]
+    return None
+
+
+def _load():
+    """Load Embree for ctypes and for numba's linker; False if it cannot be."""
+    global _lib
+    if _lib is not None:
+        return _lib is not False
+    if numba is None:
+        _lib = False
+        return False
+    path = _library_path()
+    if path is None:  # pragma: no cover - a wheel laid out differently
+        _lib = False
+        return False
+    lib = ctypes.CDLL(path)
+    _llvm.load_library_permanently(path)
+    p, i, u, z = ctypes.c_void_p, ctypes.c_int, ctypes.c_uint, ctypes.c_size_t
+    for name, res, args in (("rtcNewDevice", p, [ctypes.c_char_p]), ("rtcNewScene", p, [p]),
+                            ("rtcSetSceneFlags", None, [p, i]), ("rtcSetSceneBuildQuality", None, [p, i]),
+                            ("rtcNewGeometry", p, [p, i]), ("rtcSetNewGeometryBuffer", p, [p, i, u, i, z, z]),
+                            ("rtcCommitGeometry", None, [p]), ("rtcAttachGeometry", u, [p, p]),
+                            ("rtcReleaseGeometry", None, [p]), ("rtcCommitScene", None, [p]),
+                            ("rtcReleaseScene", None, [p]), ("rtcGetDeviceError", i, [p])):
+        fn = getattr(lib, name)
+        fn.restype, fn.argtypes = res, args
+    lib.device = lib.rtcNewDevice(None)
+    _lib = lib
+    return True
+
+
+def available():
+    """True when numba and Embree's library are both at hand."""
+    return _load()
+
+
+class PacketScene:
+    """An Embree scene (float32, robust mode: watertight along shared edges) of a mesh's
+    triangles, queried 16 rays at a time. `vertices [V, 3]` and `faces [F, 3]` numpy."""
+
+    def __init__(self, vertices, faces):
+        if not _load():
+            raise RuntimeError("Embree packets need numba and embreex (pip install numba embreex)")
+        lib = _lib
+        vertices = np.ascontiguousarray(vertices, np.float32)
+        faces = np.ascontiguousarray(faces, np.uint32)
+        self.scene = lib.rtcNewScene(lib.device)
+        lib.rtcSetSceneFlags(self.scene, 1 << 2)  # RTC_SCENE_FLAG_ROBUST
+        geometry = lib.rtcNewGeometry(lib.device, 0)  # RTC_GEOMETRY_TYPE_TRIANGLE
+        # RTC_BUFFER_TYPE_VERTEX with RTC_FORMAT_FLOAT3, RTC_BUFFER_TYPE_INDEX with RTC_FORMAT_UINT3;
+        # Embree owns the buffers (and pads the vertex buffer as it needs).
+        vb = lib.rtcSetNewGeometryBuffer(geometry, 1, 0, 0x9003, 12, max(1, len(vertices)))
+        ctypes.memmove(vb, vertices.ctypes.data, vertices.nbytes)
+        ib = lib.rtcSetNewGeometryBuffer(geometry, 0, 0, 0x5003, 12, max(1, len(faces)))
+        ctypes.memmove(ib, faces.ctypes.data, faces.nbytes)
+        lib.rtcCommitGeometry(geometry)
+        lib.rtcAttachGeometry(self.scene, geometry)
+        lib.rtcReleaseGeometry(geometry)
+        lib.rtcCommitScene(self.scene)
+        error = lib.rtcGetDeviceError(lib.device)
+        if error:  # pragma: no cover - out of memory and the like
+            raise RuntimeError(f"Embree could not build the scene (RTCError {error})")
+        finite = vertices[np.isfinite(vertices).all(1)]
+        self.extent = float((finite.max(0) - finite.min(0)).max()) if len(finite) else 0.0
+
+    def __del__(self):
+        if _lib and getattr(self, "scene", None):
+            _lib.rtcReleaseScene(self.scene)
+            self.scene = None
+
+    def plan(self, origin, direction):
+        """How to trace the rays: `(order, limits)`. `limits` says which packets go
+        together (see `limits`): all, none, or each as its own rays say, from a sample of
+        256 packets (at least 90 %, at most 10 % or between coherent). `order` is None (as
+        they come), or, for at least `SORT_BELOW` rays of which at most half of the sample's
+        packets are coherent, `_morton_order` (rays near in start point and direction
+        together), which keeps the hierarchy's nodes in cache: 1.6x faster for rays going
+        everywhere."""
+        share = _coherent_share(origin, direction, self.limits(2), 256) if origin.shape[0] else 0.0
+        mode = 1 if share >= 0.9 else 0 if share <= 0.1 else 2
+        order = None
+        if origin.shape[0] >= SORT_BELOW and share <= 0.5:
+            order = _morton_order(origin, direction)
+            mode = 2  # neighbours now, which may be coherent
+        return order, self.limits(mode)
+
+    def query(self, origin, direction, order, limits, prim, tfar=None, jitter=0.0, scale=0.0):
+        """Nearest face per ray into `prim` (int64, -1 for a miss) and, if given, its
+        float32 distance into `tfar` (inf for a miss). `origin`, `direction` `[m, 3]` numpy;
+        `order` and `limits` from `plan` (an empty order: as they come); with `jitter` > 0
+        each ray starts `jitter * max(|origin|_inf, scale)` sideways."""
+        want = tfar is not None
+        _query(self.scene, origin, direction, order, prim, tfar if want else np.empty(0, np.float32), want,
+               float(jitter), float(scale), limits)
+
+    def intersect(self, origin, direction, order, limits, faces, margin, scale, jitter, out):
+        """The query and the second phase's check in one pass: see `_fused`."""
+        _fused(self.scene, origin, direction, order, faces, float(margin), float(scale), float(jitter),
+               limits, *out)
+
+    def limits(self, mode=2):
+        """`_coherent`'s limits: COHERENT_ANGLE, COHERENT_WIDTH, COHERENT_SPREAD,
+        1 / the mesh's size; then the mode: 0 every packet ray by ray, 1 every packet
+        together, 2 each packet as `_coherent` finds it."""
+        return np.array((COHERENT_ANGLE, COHERENT_WIDTH, COHERENT_SPREAD,
+                         1.0 / self.extent if self.extent > 0 else 0.0, float(mode)))
+
+
+def backward(*arrays):
+    """`_backward` (see there): the gradients of a fused hit record, numpy arrays."""
+    _backward(*arrays)
+
+
+def face_rows(v0, n, a1, a2, unit):
+    """The second phase's per-face vectors (`triangles.face_table`, torch `[F, 3]` each) as
+    one row of 16 numbers per face, `[F, 16]` starting on a 64-byte boundary: a ray's face
+    is then one or two cache lines, not five scattered reads."""
+    count, dtype = v0.shape[0], v0.dtype
+    lanes = 64 // v0.element_size()
+    raw = torch.empty(count * 16 + lanes, dtype=dtype)
+    skip = (-raw.data_ptr() % 64) // v0.element_size()
+    rows = raw[skip:skip + count * 16].view(count, 16)
+    torch.cat((v0, n, a1, a2, unit, v0.new_zeros(count, 1)), 1, out=rows)
+    return rows
+
+
+if numba is not None:
+    _P = _nt.uintp
+    _rtc_intersect16 = _nt.ExternalFunction("rtcIntersect16", _nt.void(_P, _P, _P, _P))
+
+    @numba.njit(nogil=True, cache=True)
+    def _buffers():
+        raw = np.zeros(WIDTH * _WORDS + 16, np.float32)
+        off = ((64 - raw.ctypes.data % 64) % 64) // 4  # RTCRayHit16 is 64-byte aligned
+        ray = raw[off:off + WIDTH * _WORDS]
+        args = np.zeros(8, np.uint32)  # RTCIntersectArguments: flags, feature mask, 3 null pointers
+        args[0] = 1 << 16  # RTC_RAY_QUERY_FLAG_COHERENT
+        args[1] = 0xFFFFFFFF  # RTC_FEATURE_FLAG_ALL
+        return ray, ray.view(np.uint32), np.zeros(WIDTH, np.int32), args
+
+    @numba.njit(nogil=True, cache=True, inline="always")
+    def _load_packet(ray, iray, valid, origin, direction, lo, n, jitter, scale, limits):
+        """Fill the packet with rays lo..lo+n (moved sideways by `jitter`); whether it is
+        coherent (`_coherent`)."""
+        for k in range(WIDTH):
+            if k >= n:
+                valid[k] = 0
+                continue
+            r = lo + k
+            ox, oy, oz = np.float32(origin[r, 0]), np.float32(origin[r, 1]), np.float32(origin[r, 2])
+            dx, dy, dz = np.float32(direction[r, 0]), np.float32(direction[r, 1]), np.float32(direction[r, 2])
+            if jitter > 0:
+                # sideways by a fixed direction (the one less aligned with the ray)
+                along = abs(dx * np.float32(0.48507125) + dy * np.float32(0.72760688) + dz * np.float32(0.48507125))
+                shift = np.float32(max(max(abs(ox), abs(oy)), max(abs(oz), scale)) * jitter)
+                if along < 0.75:
+                    ox += shift * np.float32(0.48507125)
+                    oy += shift * np.float32(0.72760688)
+                    oz += shift * np.float32(0.48507125)
+                else:
+                    ox -= shift * np.float32(0.6)
+                    oz += shift * np.float32(0.8)
+            ray[k], ray[WIDTH + k], ray[2 * WIDTH + k], ray[3 * WIDTH + k] = ox, oy, oz, 0.0
+            ray[4 * WIDTH + k], ray[5 * WIDTH + k], ray[6 * WIDTH + k], ray[7 * WIDTH + k] = dx, dy, dz, 0.0
+            ray[_TFAR * WIDTH + k] = np.inf
+            iray[_MASK * WIDTH + k] = _INVALID
+            iray[_ID * WIDTH + k] = 0
+            iray[_FLAGS * WIDTH + k] = 0
+            iray[_GEOM * WIDTH + k] = _INVALID
+            valid[k] = -1
+        return _coherent(ray, n, limits) if limits[4] == 2 else limits[4] == 1
+
+    @numba.njit(nogil=True, cache=True, inline="always")
+    def _coherent(ray, n, limits):
+        """Whether to trace the packet together: its unit directions and its start points
+        (in units of the mesh's size, `limits[3]` its inverse) each lie within
+        `limits[0]` / `limits[2]` of the first ray's and within `limits[1]` of the line
+        from the first ray's to the last's (a row of camera rays is long and thin, rays
+        scattered in a cone as wide as long). NaN is never coherent."""
+        last = n - 1
+        for at, lim, wid, unit in ((4, limits[0], limits[1], True), (0, limits[2], limits[1], False)):
+            scale = 1.0 if unit else limits[3]
+            x0, y0, z0 = ray[at * WIDTH], ray[(at + 1) * WIDTH], ray[(at + 2) * WIDTH]
+            x1, y1, z1 = ray[at * WIDTH + last], ray[(at + 1) * WIDTH + last], ray[(at + 2) * WIDTH + last]
+            if unit:
+                i0 = 1.0 / np.sqrt(x0 * x0 + y0 * y0 + z0 * z0)
+                i1 = 1.0 / np.sqrt(x1 * x1 + y1 * y1 + z1 * z1)
+                x0, y0, z0, x1, y1, z1 = x0 * i0, y0 * i0, z0 * i0, x1 * i1, y1 * i1, z1 * i1
+            ax, ay, az = (x1 - x0) * scale, (y1 - y0) * scale, (z1 - z0) * scale
+            aa = ax * ax + ay * ay + az * az
+            if not aa <= lim * lim:
+                return False
+            ia = 1.0 / aa if aa > 0 else 0.0
+            for k in range(1, last):
+                x, y, z = ray[at * WIDTH + k], ray[(at + 1) * WIDTH + k], ray[(at + 2) * WIDTH + k]
+                if unit:
+                    ik = 1.0 / np.sqrt(x * x + y * y + z * z)
+                    x, y, z = x * ik, y * ik, z * ik
+                x, y, z = (x - x0) * scale, (y - y0) * scale, (z - z0) * scale
+                xx = x * x + y * y + z * z
+                s = x * ax + y * ay + z * az
+                # distance from the first ray's within the limit, from the line within the width
+                if not (xx <= lim * lim and xx - s * s * ia <= wid * wid):
+                    return False
+        return True
+
+    @numba.njit(nogil=True, cache=True)
+    def _query(scene, origin, direction, order, prim, tfar, want, jitter, scale, limits):
+        ray, iray, valid, args = _buffers()
+        sorted_ = order.shape[0] > 0
+        if sorted_:  # the rays in that order, read once (independent loads overlap)
+            origin, direction = _gather(origin, order), _gather(direction, order)
+        m = origin.shape[0]
+        for lo in range(0, m, WIDTH):
+            n = min(WIDTH, m - lo)
+            coherent = _load_packet(ray, iray, valid, origin, direction, lo, n, jitter, scale, limits)
+            _rtc_intersect16(valid.ctypes.data, scene, ray.ctypes.data, args.ctypes.data if coherent else 0)
+            for k in range(n):
+                r = order[lo + k] if sorted_ else lo + k
+                hit = iray[_GEOM * WIDTH + k] != _INVALID
+                prim[r] = iray[_PRIM * WIDTH + k] if hit else -1
+                if want:
+                    tfar[r] = ray[_TFAR * WIDTH + k] if hit else np.inf
+
+    @numba.njit(nogil=True, cache=True)
+    def _fused(scene, origin, direction, order, faces, margin, scale, jitter, limits,
+               index, t, point, normal, mask, front, unsure):
+        """Per ray: Embree's face (-1: miss), then on it in the caller's precision the
+        distance t to its plane, the point, the unit normal, the side (front: the ray
+        meets the side the normal points to) and whether the hit is clearly inside the
+        face (barycentric weights at least `margin`) and clearly in front of the start;
+        `unsure` marks the other hits, which the caller judges with the kernel. A miss:
+        t = inf, point = origin, normal 0, mask and front False. `faces [F, 16]`: see
+        `face_rows`."""
+        ray, iray, valid, args = _buffers()
+        sorted_ = order.shape[0] > 0
+        if sorted_:  # the rays in that order, read once (independent loads overlap)
+            origin, direction = _gather(origin, order), _gather(direction, order)
+        m = origin.shape[0]
+        reach_k = margin / (1.0 - margin)
+        for lo in range(0, m, WIDTH):
+            n = min(WIDTH, m - lo)
+            coherent = _load_packet(ray, iray, valid, origin, direction, lo, n, jitter, scale, limits)
+            _rtc_intersect16(valid.ctypes.data, scene, ray.ctypes.data, args.ctypes.data if coherent else 0)
+            for k in range(n):
+                j = lo + k
+                r = order[j] if sorted_ else j
+                ox, oy, oz = origin[j, 0], origin[j, 1], origin[j, 2]
+                dx, dy, dz = direction[j, 0], direction[j, 1], direction[j, 2]
+                if iray[_GEOM * WIDTH + k] == _INVALID:
+                    index[r] = -1
+                    t[r] = np.inf
+                    point[r, 0], point[r, 1], point[r, 2] = ox, oy, oz
+                    normal[r, 0], normal[r, 1], normal[r, 2] = 0.0, 0.0, 0.0
+                    mask[r] = False
+                    front[r] = False
+                    unsure[r] = False
+                    continue
+                f = iray[_PRIM * WIDTH + k]
+                row = faces[f]
+                index[r] = f
+                den = row[3] * dx + row[4] * dy + row[5] * dz
+                num = row[3] * (row[0] - ox) + row[4] * (row[1] - oy) + row[5] * (row[2] - oz)
+                tt = num / den if den != 0 else den  # 0 in the rays' dtype (the kernel decides)
+                px, py, pz = ox + tt * dx, oy + tt * dy, oz + tt * dz
+                t[r] = tt
+                point[r, 0], point[r, 1], point[r, 2] = px, py, pz
+                normal[r, 0], normal[r, 1], normal[r, 2] = row[12], row[13], row[14]
+                front[r] = den < 0
+                mask[r] = True
+                wx, wy, wz = px - row[0], py - row[1], pz - row[2]
+                u = wx * row[6] + wy * row[7] + wz * row[8]
+                v = wx * row[9] + wy * row[10] + wz * row[11]
+                # clearly in front: see triangles.second_phase (the kernel's self-hit bound)
+                reach = reach_k * (2.0 * max(max(abs(ox), abs(oy)), abs(oz)) + scale)
+                dinf = max(max(abs(dx), abs(dy)), abs(dz))
+                unsure[r] = not (min(u, v) >= margin and u + v <= 1.0 - margin and tt * dinf > reach)
+
+
+    @numba.njit(nogil=True, cache=True)
+    def _gather(a, order):
+        out = np.empty((order.shape[0], 3), a.dtype)
+        for i in range(order.shape[0]):
+            r = order[i]
+            out[i, 0], out[i, 1], out[i, 2] = a[r, 0], a[r, 1], a[r, 2]
+        return out
+
+    @numba.njit(nogil=True, cache=True)
+    def _coherent_share(origin, direction, limits, samples):
+        """The share of coherent packets among `samples` packets spread over the rays."""
+        ray, iray, valid, _ = _buffers()
+        m = origin.shape[0]
+        packs = (m + WIDTH - 1) // WIDTH
+        step = max(1, packs // samples)
+        seen = hits = 0
+        for p in range(0, packs, step):
+            lo = p * WIDTH
+            hits += _load_packet(ray, iray, valid, origin, direction, lo, min(WIDTH, m - lo), 0.0, 0.0, limits)
+            seen += 1
+        return hits / max(seen, 1)
+
+    @numba.njit(nogil=True, cache=True)
+    def _morton_order(origin, direction):
+        """Rays in the order of a 24-bit Morton code of their start point (in the rays'
+        bounding box) and unit direction, 4 bits per coordinate, by a two-pass radix sort:
+        rays that are near in both are then traced one after the other."""
+        m = origin.shape[0]
+        lo = np.full(3, np.inf)
+        hi = np.full(3, -np.inf)
+        for r in range(m):
+            for j in range(3):
+                x = origin[r, j]
+                if np.isfinite(x):
+                    lo[j] = min(lo[j], x)
+                    hi[j] = max(hi[j], x)
+        scale = np.empty(3)
+        for j in range(3):
+            scale[j] = 15.999 / (hi[j] - lo[j]) if hi[j] > lo[j] else 0.0
+        keys = np.empty(m, np.int64)
+        cell = np.empty(6, np.int64)
+        for r in range(m):
+            dl = np.sqrt(direction[r, 0] ** 2 + direction[r, 1] ** 2 + direction[r, 2] ** 2)
+            for j in range(3):
+                x = (origin[r, j] - lo[j]) * scale[j]
+                cell[j] = int(x) if x >= 0 and x < 16 else 0
+                y = (direction[r, j] / dl + 1.0) * 7.9995 if dl > 0 else 0.0
+                cell[3 + j] = int(y) if y >= 0 and y < 16 else 0
+            key = 0
+            for b in range(3, -1, -1):
+                for j in range(6):
+                    key = (key << 1) | ((cell[j] >> b) & 1)
+            keys[r] = key
+        order = np.arange(m)
+        return _radix(keys, order)
+
+    @numba.njit(nogil=True, cache=True)
+    def _radix(keys, order):
+        """`order` sorted by `keys` (24 bits), stable: two passes of 12 bits."""
+        m = keys.shape[0]
+        k2, o2 = np.empty_like(keys), np.empty_like(order)
+        for shift in (0, 12):
+            count = np.zeros(4097, np.int64)
+            for r in range(m):
+                count[((keys[r] >> shift) & 4095) + 1] += 1
+            for b in range(4096):
+                count[b + 1] += count[b]
+            for r in range(m):
+                bucket = (keys[r] >> shift) & 4095
+                at = count[bucket]
+                k2[at], o2[at] = keys[r], order[r]
+                count[bucket] = at + 1
+            keys, k2 = k2, keys
+            order, o2 = o2, order
+        return order
+
+    @numba.njit(nogil=True, cache=True)
+    def _backward(origin, direction, vertices, faces, index, t, gt, gp, gn, go, gd, gv):
+        """Gradients of the hit record (`_fused`'s t, point = origin + t direction and unit
+        normal, for the faces `index`, -1: a miss) with respect to the ray origins,
+        directions and vertex positions, given those of the outputs `gt [m]`, `gp [m, 3]`,
+        `gn [m, 3]`: added into `go`, `gd` (if not empty) and `gv [V, 3]`. For a face
+        p0 p1 p2, n = (p1 - p0) x (p2 - p0), t = n.(p0 - o) / n.d, so
+        dt/do = -n / n.d, dt/dd = -t n / n.d, dt/dp0 = n / n.d (directly) and
+        dt/dn = (p0 - o - t d) / n.d; d(n / |n|)/dn = (I - u u^T) / |n|; and a gradient G
+        on n = e1 x e2 is e2 x G on e1 and G x e1 on e2. A miss's point is its origin."""
+        m = origin.shape[0]
+        rays = go.shape[0] > 0
+        dirs = gd.shape[0] > 0
+        for r in range(m):
+            f = index[r]
+            if f < 0:
+                if rays:
+                    for j in range(3):
+                        go[r, j] += gp[r, j]
+                continue
+            a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+            p0x, p0y, p0z = np.float64(vertices[a, 0]), np.float64(vertices[a, 1]), np.float64(vertices[a, 2])
+            e1x, e1y, e1z = vertices[b, 0] - p0x, vertices[b, 1] - p0y, vertices[b, 2] - p0z
+            e2x, e2y, e2z = vertices[c, 0] - p0x, vertices[c, 1] - p0y, vertices[c, 2] - p0z
+            nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+            dx, dy, dz = np.float64(direction[r, 0]), np.float64(direction[r, 1]), np.float64(direction[r, 2])
+            den = nx * dx + ny * dy + nz * dz
+            ln = np.sqrt(nx * nx + ny * ny + nz * nz)
+            tt = np.float64(t[r])
+            gpx, gpy, gpz = np.float64(gp[r, 0]), np.float64(gp[r, 1]), np.float64(gp[r, 2])
+            gx, gy, gz = 0.0, 0.0, 0.0  # the gradient on n
+            if ln > 0:  # the unit normal's share
+                ux, uy, uz = nx / ln, ny / ln, nz / ln
+                gnx, gny, gnz = np.float64(gn[r, 0]), np.float64(gn[r, 1]), np.float64(gn[r, 2])
+                s = gnx * ux + gny * uy + gnz * uz
+                gx, gy, gz = (gnx - s * ux) / ln, (gny - s * uy) / ln, (gnz - s * uz) / ln
+            if rays:
+                go[r, 0] += gpx
+                go[r, 1] += gpy
+                go[r, 2] += gpz
+            if dirs:
+                gd[r, 0] += tt * gpx
+                gd[r, 1] += tt * gpy
+                gd[r, 2] += tt * gpz
+            if den != 0:  # t's share (t is 0, with no gradient, where den is 0)
+                g = (np.float64(gt[r]) + gpx * dx + gpy * dy + gpz * dz) / den
+                ox, oy, oz = np.float64(origin[r, 0]), np.float64(origin[r, 1]), np.float64(origin[r, 2])
+                if rays:
+                    go[r, 0] -= g * nx
+                    go[r, 1] -= g * ny
+                    go[r, 2] -= g * nz
+                if dirs:
+                    gd[r, 0] -= g * tt * nx
+                    gd[r, 1] -= g * tt * ny
+                    gd[r, 2] -= g * tt * nz
+                gx += g * (p0x - ox - tt * dx)
+                gy += g * (p0y - oy - tt * dy)
+                gz += g * (p0z - oz - tt * dz)
+                gv[a, 0] += g * nx
+                gv[a, 1] += g * ny
+                gv[a, 2] += g * nz
+            # n = e1 x e2: e2 x G on e1, G x e1 on e2
+            g1x, g1y, g1z = e2y * gz - e2z * gy, e2z * gx - e2x * gz, e2x * gy - e2y * gx
+            g2x, g2y, g2z = gy * e1z - gz * e1y, gz * e1x - gx * e1z, gx * e1y - gy * e1x
+            gv[b, 0] += g1x
+            gv[b, 1] += g1y
+            gv[b, 2] += g1z
+            gv[c, 0] += g2x
+            gv[c, 1] += g2y
+            gv[c, 2] += g2z
+            gv[a, 0] -= g1x + g2x
+            gv[a, 1] -= g1y + g2y
+            gv[a, 2] -= g1z + g2z

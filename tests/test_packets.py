@@ -1,0 +1,252 @@
+"""Embree's packet queries with the fused second phase (`core.accel.packets`), checked
+against embreex's own one-ray query, the torch BVH with the torch second phase under
+autograd, finite differences, and the same search with packets switched off."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from core import Mesh, Rays
+from core.accel import embree as embree_module
+from core.accel import packets
+from core.geometry import icosphere
+
+pytestmark = pytest.mark.skipif(not packets.available(), reason="Embree packets need numba and embreex")
+
+
+def scattered_rays(n, dtype=torch.float64, seed=0, radius=3.0, target=0.8):
+    g = torch.Generator().manual_seed(seed)
+    o = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    o = o / o.norm(dim=1, keepdim=True) * radius
+    d = (torch.rand(n, 3, generator=g, dtype=torch.float64) * 2 - 1) * target - o
+    return o.to(dtype), (d / d.norm(dim=1, keepdim=True)).to(dtype)
+
+
+def camera_rays(side, dtype=torch.float64):
+    """A pinhole camera at z = -4 looking at the origin: rows of neighbouring rays."""
+    u = torch.linspace(-0.3, 0.3, side, dtype=torch.float64)
+    y, x = torch.meshgrid(u, u, indexing="ij")
+    d = torch.stack((x, y, torch.ones_like(x)), -1).reshape(-1, 3)
+    o = torch.tensor([0.0, 0.0, -4.0], dtype=torch.float64).expand_as(d).contiguous()
+    return o.to(dtype), (d / d.norm(dim=1, keepdim=True)).to(dtype)
+
+
+def force(monkeypatch, together):
+    """Every packet traced together, or every one ray by ray."""
+    for name in ("COHERENT_ANGLE", "COHERENT_SPREAD", "COHERENT_WIDTH"):
+        monkeypatch.setattr(packets, name, 1e30 if together else -1.0)
+
+
+def assert_same_hits(a, b, rtol):
+    """The same face on all rays but ties (a shared edge or vertex: the same distance)."""
+    assert torch.equal(a.mask, b.mask)
+    same = a.index == b.index
+    assert float(same.double().mean()) >= 0.9999
+    assert torch.allclose(a.t[~same], b.t[~same], rtol=rtol)
+    both = same & a.mask
+    assert torch.allclose(a.t[both], b.t[both], rtol=rtol, atol=0)
+    assert torch.allclose(a.point[both], b.point[both], rtol=rtol, atol=rtol)
+    assert torch.equal(a.normal[both], b.normal[both]) and torch.equal(a.front[both], b.front[both])
+
+
+def test_the_mesh_uses_packets():
+    v, f = icosphere(2)
+    assert Mesh(v, f).embree().packets is not None
+
+
+def test_packet_query_matches_embreex_one_ray_query(monkeypatch):
+    """The same Embree scene asked by embreex ray by ray (rtcIntersect1) and in packets
+    of 16: the same faces (ties aside) and the same float32 distances."""
+    v, f = icosphere(5)
+    o, d = scattered_rays(20000, torch.float32, seed=2)
+    index = Mesh(v, f).embree()
+    out = index.scene.run(o.numpy(), d.numpy(), query="INTERSECT", output=1)
+    ref_prim, ref_t = out["primID"].astype(np.int64), out["tfar"]
+    for together in (False, True):
+        prim, t = np.empty(len(o), np.int64), np.empty(len(o), np.float32)
+        force(monkeypatch, together)
+        index.packets.query(o.numpy(), d.numpy(), np.empty(0, np.int64), index.packets.limits(), prim, t)
+        assert np.array_equal(prim >= 0, ref_prim >= 0)
+        same = prim == ref_prim
+        assert same.mean() >= 0.9999
+        hit = prim >= 0
+        np.testing.assert_allclose(t[hit], ref_t[hit], rtol=1e-6)
+        assert np.all(np.isinf(t[~hit]))
+
+
+def test_a_camera_row_is_coherent_and_a_cone_of_the_same_angle_is_not():
+    """`_coherent` on packets made by hand: 16 directions along a line (a row of a
+    camera) within 0.08 rad, and 16 scattered in a cone of 0.08 rad; the start points
+    the same, then spread sideways."""
+    scene = Mesh(*icosphere(1)).embree().packets
+    limits = scene.limits(2)
+    g = np.random.default_rng(0)
+    row = np.stack((np.linspace(-0.04, 0.04, 16), np.zeros(16), np.ones(16)), 1)
+    cone = np.concatenate((np.zeros((1, 3)), g.uniform(-0.04, 0.04, (15, 3)))) + [0, 0, 1]
+    cone[:, 2] = 1
+    start = np.zeros((16, 3)) + [0, 0, -3]
+
+    def coherent(o, d):
+        ray, iray, valid, _ = packets._buffers()
+        return packets._load_packet(ray, iray, valid, o.astype(np.float32), d.astype(np.float32), 0, 16, 0.0, 0.0, limits)
+    assert coherent(start, row)
+    assert not coherent(start, cone)
+    spread = start + np.stack((np.zeros(16), np.linspace(0, 1, 16), np.zeros(16)), 1) * 0.05 * scene.extent
+    assert coherent(spread, row)
+    sideways = spread + g.uniform(0, 0.05 * scene.extent, (16, 3))
+    assert not coherent(sideways, row)
+    bad = row.copy()
+    bad[5] = np.nan
+    assert not coherent(start, bad)
+
+
+def test_plan_sorts_scattered_rays_and_keeps_a_camera_s():
+    v, f = icosphere(3)
+    scene = Mesh(v, f).embree().packets
+    o, d = camera_rays(300, torch.float32)  # 90,000 rays in rows
+    order, limits = scene.plan(o.numpy(), d.numpy())
+    assert order is None and limits[4] == 1  # all together
+    o, d = scattered_rays(1 << 17, torch.float32, seed=4)
+    order, limits = scene.plan(o.numpy(), d.numpy())
+    assert order is not None and np.array_equal(np.sort(order), np.arange(len(o)))
+    assert limits[4] == 2
+    # Neighbours in that order are near in start point and direction.
+    jump = lambda x: float(np.abs(np.diff(x, axis=0)).sum(1).mean())
+    assert jump(o.numpy()[order]) < 0.2 * jump(o.numpy())
+    assert jump(d.numpy()[order]) < 0.2 * jump(d.numpy())
+    # Few rays are traced as they come.
+    order, limits = scene.plan(o.numpy()[:1000], d.numpy()[:1000])
+    assert order is None and limits[4] == 0  # each ray by itself
+    # Half camera rows, half scattered: each packet as its rays say.
+    oc, dc = camera_rays(100, torch.float32)
+    mixed = [np.concatenate((a.numpy(), b.numpy()[:10000])) for a, b in ((oc, o), (dc, d))]
+    assert scene.plan(*mixed)[1][4] == 2
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_sorted_coherent_and_one_by_one_paths_agree_with_the_torch_search(dtype, monkeypatch):
+    v, f = icosphere(4, dtype=dtype)
+    mesh = Mesh(v, f)
+    o, d = scattered_rays(1 << 17, dtype, seed=6)
+    rays = Rays(o, d)
+    with torch.no_grad():
+        reference = mesh.intersect(rays, backend="torch")
+        sorted_ = mesh.intersect(rays)
+        monkeypatch.setattr(packets, "SORT_BELOW", 1 << 40)
+        plain = mesh.intersect(rays)
+        force(monkeypatch, True)
+        together = mesh.intersect(rays)
+    rtol = 1e-5 if dtype == torch.float32 else 1e-12
+    for hit in (sorted_, plain, together):
+        assert_same_hits(hit, reference, rtol)
+
+
+@pytest.mark.parametrize("together", [False, True])
+def test_camera_rays_through_a_grid_s_edges_and_vertices_all_hit(together, monkeypatch):
+    """Packets on a flat grid of triangles, ray by ray or together, the rays aimed
+    exactly at its vertices and edge midpoints: watertight, each ray hits, at the aimed
+    point."""
+    force(monkeypatch, together)
+    n = 24
+    u = torch.linspace(-1, 1, n + 1, dtype=torch.float64)
+    y, x = torch.meshgrid(u, u, indexing="ij")
+    v = torch.stack((x, y, torch.zeros_like(x)), -1).reshape(-1, 3)
+    k = torch.arange(n * (n + 1)).reshape(n, n + 1)[:, :n].reshape(-1)
+    f = torch.cat((torch.stack((k, k + 1, k + n + 2), 1), torch.stack((k, k + n + 2, k + n + 1), 1)))
+    inner = v[(v[:, :2].abs() < 0.999).all(1)]
+    mids = (inner[:-1] + inner[1:]) / 2
+    targets = torch.cat((inner, mids[(mids[:, :2].abs() < 0.999).all(1)]))
+    eye = torch.tensor([0.013, -0.021, -3.0], dtype=torch.float64)
+    d = targets - eye
+    d = d / d.norm(dim=1, keepdim=True)
+    o = eye.expand_as(d).contiguous()
+    for dtype in (torch.float32, torch.float64):
+        mesh = Mesh(v.to(dtype), f)
+        with torch.no_grad():
+            hit = mesh.intersect(Rays(o.to(dtype), d.to(dtype)))
+        assert bool(hit.mask.all()), f"{int((~hit.mask).sum())} rays passed through"
+        tol = 1e-5 if dtype == torch.float32 else 1e-12
+        assert float((hit.point.double() - targets).abs().max()) < tol
+
+
+def torch_reference(v, f, o, d, weights):
+    """The hit record and gradients by the torch BVH and the torch second phase, under autograd."""
+    vv, oo, dd = (x.clone().requires_grad_() for x in (v, o, d))
+    hit = Mesh(vv, f, backend="torch").intersect(Rays(oo, dd))
+    loss(hit, weights).backward()
+    return hit, vv.grad, oo.grad, dd.grad
+
+
+def loss(hit, weights):
+    return (torch.where(hit.mask, hit.t, 0) * weights[:, 0]).sum() + (hit.point * weights[:, 1:4]).sum() \
+        + (hit.normal * weights[:, 4:7]).sum()
+
+
+def test_fused_gradients_match_autograd_of_the_torch_second_phase():
+    """d(loss)/d(vertices, origins, directions) of a loss over t, points and normals, some
+    rays missing: the compiled backward against autograd through the torch second phase."""
+    v, f = icosphere(3, dtype=torch.float64)
+    o, d = scattered_rays(6000, seed=8, target=1.3)  # about a third miss
+    weights = torch.randn(len(o), 7, generator=torch.Generator().manual_seed(9), dtype=torch.float64)
+    ref, gv_ref, go_ref, gd_ref = torch_reference(v, f, o, d, weights)
+    assert 0.2 < float((~ref.mask).double().mean()) < 0.6
+    vv, oo, dd = (x.clone().requires_grad_() for x in (v, o, d))
+    hit = Mesh(vv, f).intersect(Rays(oo, dd))
+    loss(hit, weights).backward()
+    assert_same_hits(hit, ref, 1e-12)
+    for ours, theirs in ((vv.grad, gv_ref), (oo.grad, go_ref), (dd.grad, gd_ref)):
+        assert torch.isfinite(ours).all()
+        assert float((ours - theirs).norm() / theirs.norm()) < 1e-12
+    # A miss's point is its origin: its origin's gradient is the point's weight.
+    miss = ~hit.mask
+    assert torch.equal(oo.grad[miss], weights[miss, 1:4])
+
+
+def test_fused_gradient_matches_a_central_difference():
+    v, f = icosphere(2, dtype=torch.float64)
+    o, d = scattered_rays(400, seed=10, target=0.5)
+    weights = torch.randn(len(o), 7, generator=torch.Generator().manual_seed(11), dtype=torch.float64)
+    vv = v.clone().requires_grad_()
+    loss(Mesh(vv, f).intersect(Rays(o, d)), weights).backward()
+    hit = Mesh(v, f).intersect(Rays(o, d))
+    vertex = int(f[hit.index[hit.mask][0]][1])
+    for axis in range(3):
+        h = 1e-6
+        plus, minus = v.clone(), v.clone()
+        plus[vertex, axis] += h
+        minus[vertex, axis] -= h
+        with torch.no_grad():
+            numeric = (loss(Mesh(plus, f).intersect(Rays(o, d)), weights)
+                       - loss(Mesh(minus, f).intersect(Rays(o, d)), weights)) / (2 * h)
+        assert abs(float(vv.grad[vertex, axis]) - float(numeric)) < 1e-6 * max(1.0, abs(float(numeric)))
+
+
+def test_without_packets_the_embreex_path_gives_the_same_hits(monkeypatch):
+    v, f = icosphere(4)
+    o, d = scattered_rays(30000, torch.float32, seed=12)
+    with torch.no_grad():
+        fused = Mesh(v, f).intersect(Rays(o, d))
+        monkeypatch.setattr(packets, "_lib", False)  # as if numba were missing
+        mesh = Mesh(v, f)
+        assert mesh.embree().packets is None
+        plain = mesh.intersect(Rays(o, d))
+    assert_same_hits(fused, plain, 1e-5)  # float32: the two round t differently
+
+
+def test_two_threads_give_the_same_numbers_as_one():
+    v, f = icosphere(4)
+    o, d = scattered_rays(1 << 17, torch.float32, seed=13)
+    mesh = Mesh(v, f)
+    before = torch.get_num_threads()
+    try:
+        results = []
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            assert embree_module.cpus() <= threads
+            with torch.no_grad():
+                results.append(mesh.intersect(Rays(o, d)))
+    finally:
+        torch.set_num_threads(before)
+    for name in ("t", "point", "normal", "mask", "front", "index"):
+        assert torch.equal(getattr(results[0], name), getattr(results[1], name))
