@@ -250,3 +250,23 @@ def test_two_threads_give_the_same_numbers_as_one():
         torch.set_num_threads(before)
     for name in ("t", "point", "normal", "mask", "front", "index"):
         assert torch.equal(getattr(results[0], name), getattr(results[1], name))
+
+
+def test_two_threads_give_the_same_gradients_as_one():
+    """The backward pass split over threads, each adding into its own copy of the
+    vertex gradients: the same sums, to rounding."""
+    v, f = icosphere(4, dtype=torch.float64)
+    o, d = scattered_rays(1 << 16, seed=14)
+    before = torch.get_num_threads()
+    grads = []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            vv, oo = v.clone().requires_grad_(), o.clone().requires_grad_()
+            hit = Mesh(vv, f).intersect(Rays(oo, d))
+            (torch.where(hit.mask, hit.t, 0).sum() + hit.normal.sum()).backward()
+            grads.append((vv.grad, oo.grad))
+    finally:
+        torch.set_num_threads(before)
+    assert torch.allclose(grads[0][0], grads[1][0], rtol=1e-12, atol=1e-12)
+    assert torch.equal(grads[0][1], grads[1][1])

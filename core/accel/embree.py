@@ -201,6 +201,25 @@ class EmbreeIndex:
         self._split(o, d, None, lambda oo, dd, order, limits, sl: self.packets.intersect(
             oo, dd, order, limits, rows, margin, self.scale, JITTER, [x[sl] for x in out]))
 
+    def backward(self, origin, direction, vertices, faces, index, t, gt, gp, gn, go, gd, gv):
+        """`packets.backward` (the gradients of `intersect`'s record, numpy arrays) with the
+        rays split over `cpus()` threads, each adding into its own copy of `gv`."""
+        m = origin.shape[0]
+        threads = max(1, min(cpus(), m // QUERY_CHUNK))
+        bounds = [m * k // threads for k in range(threads + 1)]
+        sums = [gv] + [np.zeros_like(gv) for _ in range(threads - 1)]
+
+        def share(k):
+            rows = slice(bounds[k], bounds[k + 1])
+            packets.backward(origin[rows], direction[rows], vertices, faces, index[rows], t[rows], gt[rows], gp[rows],
+                             gn[rows], go[rows] if go.shape[0] else go, gd[rows] if gd.shape[0] else gd, sums[k])
+        if threads == 1:
+            share(0)
+        else:
+            list(_pool().map(share, range(threads)))
+            for extra in sums[1:]:
+                gv += extra
+
     def _jitter(self, o, d):
         """The query's start points `o` moved sideways (see the class notes), float32."""
         d0, d1, d2 = d.unbind(-1)  # by columns: see kernels.dot3

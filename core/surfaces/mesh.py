@@ -35,7 +35,6 @@ import torch
 from .. import _checks, kernels
 from ..accel.bvh import TorchBVH, brute_force_search
 from ..accel.embree import EmbreeIndex, embree_available, settle
-from ..accel import packets
 from ..accel.packets import face_rows
 from ..ray import Hit, Rays
 from .base import Surface, Tessellation
@@ -300,11 +299,13 @@ class Mesh(Surface):
             with torch.no_grad():
                 settled = settle(self, origin.detach()[rows], direction.detach()[rows], hit.index[rows], near)
             again = second_phase(rays.select(rows), self, vertices, settled)
-            names = ("t", "point", "normal", "mask", "front", "index")
+            for n in ("mask", "front", "index"):  # no gradients: mended in place
+                getattr(hit, n).index_put_((rows,), getattr(again, n))
             if graded:
-                hit = Hit(*(getattr(hit, n).index_put((rows,), getattr(again, n)) for n in names))
+                hit = Hit(*(getattr(hit, n).index_put((rows,), getattr(again, n)) for n in ("t", "point", "normal")),
+                          hit.mask, hit.front, hit.index)
             else:
-                for n in names:
+                for n in ("t", "point", "normal"):
                     getattr(hit, n).index_put_((rows,), getattr(again, n))
         return hit
 
@@ -335,7 +336,9 @@ class _FusedHit(torch.autograd.Function):
         hit, unsure = _fused_forward(mesh, index, origin.detach(), direction.detach(), origin.dtype)
         ctx.mark_non_differentiable(hit.mask, hit.front, hit.index, unsure)
         ctx.save_for_backward(origin.detach(), direction.detach(), vertices.detach(), hit.t)
-        ctx.faces, ctx.index = mesh.faces, hit.index.clone()
+        # (the caller mends `index` in place on the rows it settles anew, whose values it
+        # also replaces, so that no gradient comes back to them here)
+        ctx.faces, ctx.index, ctx.embree = mesh.faces, hit.index, index
         return hit.t, hit.point, hit.normal, hit.mask, hit.front, hit.index, unsure
 
     @staticmethod
@@ -347,9 +350,9 @@ class _FusedHit(torch.autograd.Function):
         go = torch.zeros_like(origin) if need_o else origin.new_empty(0, 3)
         gd = torch.zeros_like(direction) if need_d else direction.new_empty(0, 3)
         gv = torch.zeros_like(vertices)
-        packets.backward(origin.contiguous().numpy(), direction.contiguous().numpy(), vertices.contiguous().numpy(),
-                         ctx.faces.numpy(), ctx.index.numpy(), t.numpy(), gt.numpy(), gp.numpy(), gn.numpy(),
-                         go.numpy(), gd.numpy(), gv.numpy())
+        ctx.embree.backward(origin.contiguous().numpy(), direction.contiguous().numpy(), vertices.contiguous().numpy(),
+                            ctx.faces.numpy(), ctx.index.numpy(), t.numpy(), gt.numpy(), gp.numpy(), gn.numpy(),
+                            go.numpy(), gd.numpy(), gv.numpy())
         return (go if need_o else None), (gd if need_d else None), (gv if need_v else None), None, None
 
 
