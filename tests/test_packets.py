@@ -270,3 +270,40 @@ def test_two_threads_give_the_same_gradients_as_one():
         torch.set_num_threads(before)
     assert torch.allclose(grads[0][0], grads[1][0], rtol=1e-12, atol=1e-12)
     assert torch.equal(grads[0][1], grads[1][1])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_compiled_kernel_is_the_torch_kernel_bit_for_bit(dtype):
+    """`packets._woop` against `kernels.triangle_intersect` on 200,000 rays: aimed at
+    edge points, vertices and inside points, some starting on the triangle, some in random
+    directions; the same hits and the same 'passes inside' answers on every ray."""
+    import numba
+
+    from core import kernels
+
+    @numba.njit
+    def judge(o, d, vertices, ulps, hit, near):
+        for i in range(o.shape[0]):
+            hit[i], near[i] = packets._woop(o[i, 0], o[i, 1], o[i, 2], d[i, 0], d[i, 1], d[i, 2], vertices,
+                                            3 * i, 3 * i + 1, 3 * i + 2, ulps)
+
+    g = torch.Generator().manual_seed(15)
+    n = 200_000
+    tri = torch.randn(n, 3, 3, generator=g, dtype=torch.float64)
+    w = torch.rand(n, 1, generator=g, dtype=torch.float64)
+    edge = tri[:, 0] * w + tri[:, 1] * (1 - w)
+    inner = tri.mean(1) + 0.3 * torch.randn(n, 3, generator=g, dtype=torch.float64)
+    target = torch.where(torch.rand(n, 1, generator=g) < 0.5, edge, inner)
+    target[::7] = tri[::7, 2]
+    o = torch.randn(n, 3, generator=g, dtype=torch.float64) * 3
+    o[::5] = target[::5]  # starting on the triangle's plane (on it, for the edge points)
+    d = target - o
+    d[::5] = torch.randn(n // 5, 3, generator=g, dtype=torch.float64)
+    tri, o, d = tri.to(dtype), o.to(dtype), d.to(dtype)
+    _, bary, hit = kernels.triangle_intersect(o, d, tri[:, 0], tri[:, 1], tri[:, 2])
+    ours, near = np.empty(n, bool), np.empty(n, bool)
+    vertices = tri.reshape(-1, 3).numpy()
+    judge(o.numpy(), d.numpy(), vertices, vertices.dtype.type(kernels.SELF_HIT_ULPS * torch.finfo(dtype).eps), ours, near)
+    assert 0.2 < hit.double().mean() < 0.8
+    assert np.array_equal(ours, hit.numpy())
+    assert np.array_equal(near, (bary >= 0).all(-1).numpy())

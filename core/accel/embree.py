@@ -193,13 +193,16 @@ class EmbreeIndex:
         else:
             list(_pool().map(share, range(threads)))
 
-    def intersect(self, origin, direction, faces, margin, out):
-        """Embree's face per ray and the second phase's check in one pass (`packets`):
-        fills `out` = (index, t, point, normal, mask, front, unsure), numpy arrays;
-        `faces` is `packets.face_rows` of the mesh in the rays' dtype."""
+    def intersect(self, origin, direction, faces, vertices, corners, margin, out):
+        """Embree's face per ray, the second phase and the kernel where it is needed, in
+        one pass (`packets._fused`): fills `out` = (index, t, point, normal, mask, front,
+        status), numpy arrays; `faces` is `packets.face_rows` of the mesh in the rays'
+        dtype, `vertices` its vertices in that dtype and `corners` its faces (tensors)."""
         o, d, rows = origin.contiguous().numpy(), direction.contiguous().numpy(), faces.numpy()
+        v, c = vertices.contiguous().numpy(), corners.contiguous().numpy()
+        ulps = v.dtype.type(kernels.SELF_HIT_ULPS * torch.finfo(vertices.dtype).eps)
         self._split(o, d, None, lambda oo, dd, order, limits, sl: self.packets.intersect(
-            oo, dd, order, limits, rows, margin, self.scale, JITTER, [x[sl] for x in out]))
+            oo, dd, order, limits, rows, v, c, ulps, margin, self.scale, JITTER, [x[sl] for x in out]))
 
     def backward(self, origin, direction, vertices, faces, index, t, gt, gp, gn, go, gd, gv):
         """`packets.backward` (the gradients of `intersect`'s record, numpy arrays) with the

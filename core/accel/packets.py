@@ -159,10 +159,11 @@ class PacketScene:
         _query(self.scene, origin, direction, order, prim, tfar if want else np.empty(0, np.float32), want,
                float(jitter), float(scale), limits)
 
-    def intersect(self, origin, direction, order, limits, faces, margin, scale, jitter, out):
-        """The query and the second phase's check in one pass: see `_fused`."""
-        _fused(self.scene, origin, direction, order, faces, float(margin), float(scale), float(jitter),
-               limits, *out)
+    def intersect(self, origin, direction, order, limits, faces, vertices, corners, ulps, margin, scale, jitter, out):
+        """The query and the second phase, the kernel where it is needed, in one pass:
+        see `_fused`."""
+        _fused(self.scene, origin, direction, order, faces, vertices, corners, ulps, float(margin), float(scale),
+               float(jitter), limits, *out)
 
     def limits(self, mode=2):
         """`_coherent`'s limits: COHERENT_ANGLE, COHERENT_WIDTH, COHERENT_SPREAD,
@@ -289,15 +290,18 @@ if numba is not None:
                     tfar[r] = ray[_TFAR * WIDTH + k] if hit else np.inf
 
     @numba.njit(nogil=True, cache=True)
-    def _fused(scene, origin, direction, order, faces, margin, scale, jitter, limits,
-               index, t, point, normal, mask, front, unsure):
+    def _fused(scene, origin, direction, order, faces, vertices, corners, ulps, margin, scale, jitter, limits,
+               index, t, point, normal, mask, front, status):
         """Per ray: Embree's face (-1: miss), then on it in the caller's precision the
-        distance t to its plane, the point, the unit normal, the side (front: the ray
-        meets the side the normal points to) and whether the hit is clearly inside the
-        face (barycentric weights at least `margin`) and clearly in front of the start;
-        `unsure` marks the other hits, which the caller judges with the kernel. A miss:
-        t = inf, point = origin, normal 0, mask and front False. `faces [F, 16]`: see
-        `face_rows`."""
+        distance t to its plane, the point, the unit normal and the side (front: the ray
+        meets the side the normal points to). A hit clearly inside the face (barycentric
+        weights at least `margin`) and clearly in front of the start is taken; any other
+        is judged by the kernel (`_woop`, on the face's `corners` of `vertices`, with the
+        self-hit bound `ulps`): `status` 0 where the hit stands, else 1 where the kernel
+        rejects it and the ray passes inside the face too near its start (the surface it
+        leaves), 2 where it passes outside (its `mask` false; the caller settles both). A
+        miss: t = inf, point = origin, normal 0, mask and front False, status 0.
+        `faces [F, 16]`: see `face_rows`."""
         ray, iray, valid, args = _buffers()
         sorted_ = order.shape[0] > 0
         if sorted_:  # the rays in that order, read once (independent loads overlap)
@@ -320,7 +324,7 @@ if numba is not None:
                     normal[r, 0], normal[r, 1], normal[r, 2] = 0.0, 0.0, 0.0
                     mask[r] = False
                     front[r] = False
-                    unsure[r] = False
+                    status[r] = 0
                     continue
                 f = iray[_PRIM * WIDTH + k]
                 row = faces[f]
@@ -340,7 +344,55 @@ if numba is not None:
                 # clearly in front: see triangles.second_phase (the kernel's self-hit bound)
                 reach = reach_k * (2.0 * max(max(abs(ox), abs(oy)), abs(oz)) + scale)
                 dinf = max(max(abs(dx), abs(dy)), abs(dz))
-                unsure[r] = not (min(u, v) >= margin and u + v <= 1.0 - margin and tt * dinf > reach)
+                if min(u, v) >= margin and u + v <= 1.0 - margin and tt * dinf > reach:
+                    status[r] = 0
+                    continue
+                hit, near = _woop(ox, oy, oz, dx, dy, dz, vertices, corners[f, 0], corners[f, 1], corners[f, 2], ulps)
+                mask[r] = hit
+                status[r] = 0 if hit else 1 if near else 2
+
+    @numba.njit(nogil=True, cache=True, inline="always")
+    def _woop(ox, oy, oz, dx, dy, dz, vertices, a, b, c, ulps):
+        """`core.kernels.triangle_intersect` for one ray and the triangle of vertices a, b,
+        c, the same operations in the same order and dtype (so the same answer, bit for
+        bit: tests/test_packets.py): `(hit, near)`, near where all three barycentric
+        weights are at least 0 (the ray passes inside the triangle, whether or not the
+        hit counts). `ulps` is SELF_HIT_ULPS * eps in the rays' dtype."""
+        one = ulps / ulps  # 1 in the dtype
+        adx, ady, adz = abs(dx), abs(dy), abs(dz)
+        kz = 0  # the largest |component|, the first of equals (as argmax)
+        if ady > adx:
+            kz = 1
+        if adz > max(adx, ady):
+            kz = 2
+        kx = (kz + 1) % 3
+        ky = (kx + 1) % 3
+        o = (ox, oy, oz)
+        d = (dx, dy, dz)
+        dzk = d[kz]
+        if dzk < 0:  # keep the winding
+            kx, ky = ky, kx
+        sx, sy, sz = d[kx] / dzk, d[ky] / dzk, one / dzk
+        pa = (vertices[a, kx] - o[kx], vertices[a, ky] - o[ky], vertices[a, kz] - o[kz])
+        pb = (vertices[b, kx] - o[kx], vertices[b, ky] - o[ky], vertices[b, kz] - o[kz])
+        pc = (vertices[c, kx] - o[kx], vertices[c, ky] - o[ky], vertices[c, kz] - o[kz])
+        ax, ay, az = pa[0] - sx * pa[2], pa[1] - sy * pa[2], sz * pa[2]
+        bx, by, bz = pb[0] - sx * pb[2], pb[1] - sy * pb[2], sz * pb[2]
+        cx, cy, cz = pc[0] - sx * pc[2], pc[1] - sy * pc[2], sz * pc[2]
+        u = cx * by - cy * bx
+        v = ax * cy - ay * cx
+        w = bx * ay - by * ax
+        inside = (u >= 0 and v >= 0 and w >= 0) or (u <= 0 and v <= 0 and w <= 0)
+        det = u + v + w
+        tsum = u * az + v * bz + w * cz
+        t = tsum / det if det != 0 else tsum - tsum
+        zmax = max(max(abs(az), abs(bz)), abs(cz)) + max(max(abs(ox), abs(oy)), abs(oz)) * abs(sz)
+        hit = inside and det != 0 and t > ulps * zmax
+        if det != 0:
+            near = u / det >= 0 and v / det >= 0 and w / det >= 0
+        else:  # safe_divide gives 0 (and NaN stays NaN)
+            near = u - u >= 0 and v - v >= 0 and w - w >= 0
+        return hit, near
 
 
     @numba.njit(nogil=True, cache=True)

@@ -276,26 +276,19 @@ class Mesh(Surface):
 
 
     def _fused(self, rays, index, vertices, out):
-        """`_intersect` by Embree's packets with the second phase in the same compiled
-        pass (`core.accel.packets`; with gradients through `_FusedHit`). The hits it is
-        unsure of are judged by the kernel, and those the kernel rejects are settled as
-        in `_intersect`."""
-        dtype = rays.dtype
+        """`_intersect` by Embree's packets with the second phase and the kernel in the
+        same compiled pass (`core.accel.packets`; with gradients through `_FusedHit`); the
+        rays whose face the kernel rejects are settled as in `_intersect`."""
         origin, direction = rays.origin, rays.direction
         if torch.is_grad_enabled() and (origin.requires_grad or direction.requires_grad or vertices.requires_grad):
-            *fields, unsure = _FusedHit.apply(origin, direction, vertices, self, index)
+            *fields, status = _FusedHit.apply(origin, direction, vertices, self, index)
             hit, graded = Hit(*fields), True
         else:
-            hit, unsure = _fused_forward(self, index, origin.detach(), direction.detach(), dtype, out)
+            hit, status = _fused_forward(self, index, origin.detach(), direction.detach(), vertices.detach(), out)
             graded = False
-        rows = unsure.nonzero().squeeze(1)
+        rows = status.nonzero().squeeze(1)
         if rows.numel():
-            o, d = origin.detach()[rows], direction.detach()[rows]
-            tri = vertices.detach()[self.faces[hit.index[rows]]]
-            _, bary, ok = kernels.triangle_intersect(o, d, tri[:, 0], tri[:, 1], tri[:, 2])
-            hit.mask.index_put_((rows,), ok)
-            rows, near = rows[~ok], (bary >= 0).all(-1)[~ok]
-        if rows.numel():
+            near = status[rows] == 1
             with torch.no_grad():
                 settled = settle(self, origin.detach()[rows], direction.detach()[rows], hit.index[rows], near)
             again = second_phase(rays.select(rows), self, vertices, settled)
@@ -310,19 +303,19 @@ class Mesh(Surface):
         return hit
 
 
-def _fused_forward(mesh, index, origin, direction, dtype, out=None):
-    """The hit record by `EmbreeIndex.intersect` (no gradients) and the `unsure` mask;
-    points and normals are written into `out [m, 2, 3]` when it is given."""
-    m = origin.shape[0]
+def _fused_forward(mesh, index, origin, direction, vertices, out=None):
+    """The hit record by `EmbreeIndex.intersect` (no gradients) and its `status` (see
+    `packets._fused`); points and normals are written into `out [m, 2, 3]` if given."""
+    m, dtype = origin.shape[0], origin.dtype
     if out is None:
         out = torch.empty(m, 2, 3, dtype=dtype)
     hit = Hit(torch.empty(m, dtype=dtype), out[:, 0], out[:, 1], torch.empty(m, dtype=torch.bool),
               torch.empty(m, dtype=torch.bool), torch.empty(m, dtype=torch.long))
-    unsure = torch.empty(m, dtype=torch.bool)
-    arrays = [x.numpy() for x in (hit.index, hit.t, hit.point, hit.normal, hit.mask, hit.front, unsure)]
+    status = torch.empty(m, dtype=torch.int8)
+    arrays = [x.numpy() for x in (hit.index, hit.t, hit.point, hit.normal, hit.mask, hit.front, status)]
     rows = mesh._cached(("rows", dtype), lambda: face_rows(*mesh.face_table(dtype)))
-    index.intersect(origin, direction, rows, CHECK_MARGIN, arrays)
-    return hit, unsure
+    index.intersect(origin, direction, rows, vertices, mesh.faces, CHECK_MARGIN, arrays)
+    return hit, status
 
 
 class _FusedHit(torch.autograd.Function):
@@ -333,13 +326,13 @@ class _FusedHit(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, origin, direction, vertices, mesh, index):
-        hit, unsure = _fused_forward(mesh, index, origin.detach(), direction.detach(), origin.dtype)
-        ctx.mark_non_differentiable(hit.mask, hit.front, hit.index, unsure)
+        hit, status = _fused_forward(mesh, index, origin.detach(), direction.detach(), vertices.detach())
+        ctx.mark_non_differentiable(hit.mask, hit.front, hit.index, status)
         ctx.save_for_backward(origin.detach(), direction.detach(), vertices.detach(), hit.t)
         # (the caller mends `index` in place on the rows it settles anew, whose values it
         # also replaces, so that no gradient comes back to them here)
         ctx.faces, ctx.index, ctx.embree = mesh.faces, hit.index, index
-        return hit.t, hit.point, hit.normal, hit.mask, hit.front, hit.index, unsure
+        return hit.t, hit.point, hit.normal, hit.mask, hit.front, hit.index, status
 
     @staticmethod
     def backward(ctx, gt, gp, gn, *_):
