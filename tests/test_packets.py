@@ -307,3 +307,36 @@ def test_the_compiled_kernel_is_the_torch_kernel_bit_for_bit(dtype):
     assert 0.2 < hit.double().mean() < 0.8
     assert np.array_equal(ours, hit.numpy())
     assert np.array_equal(near, (bary >= 0).all(-1).numpy())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_exact_and_ring_searches_match_the_torch_ones(dtype):
+    """The settling searches compiled (`nearest_all`, `nearest_of`) against the torch
+    ones (`sphere_filtered_search`, every pair by `brute_force_search`): the same face
+    per ray, on a soup with rays aimed at its vertices and edges among random ones."""
+    from core.accel.bvh import brute_force_search
+
+    g = torch.Generator().manual_seed(16)
+    tri = (torch.rand(300, 1, 3, generator=g, dtype=torch.float64) * 4 - 2
+           + 0.5 * torch.randn(300, 3, 3, generator=g, dtype=torch.float64)).to(dtype)
+    mesh = Mesh(tri)
+    o, d = scattered_rays(3000, dtype, seed=17, radius=5.0, target=2.0)
+    aims = torch.cat((tri[:200, 0], (tri[:200, 1] + tri[:200, 2]) / 2))
+    o2 = torch.full_like(aims, 6.0)
+    o, d = torch.cat((o, o2)), torch.cat((d, aims - o2))
+    vertices = mesh.vertices.detach()
+    centre, radius = mesh.bounding_spheres(dtype)
+    ours = packets.nearest_all(o, d, vertices, mesh.faces, centre, radius)
+    theirs = embree_module.sphere_filtered_search(o, d, mesh.triangles.detach(), centre, radius)
+    assert torch.equal(ours, theirs)
+    assert torch.equal(ours, brute_force_search(o, d, mesh.triangles.detach()))
+    assert 0.2 < float((ours >= 0).double().mean()) < 0.95
+    # Among given faces per ray (-1 padding): every face, then a random half.
+    every = torch.arange(len(mesh)).expand(len(o), -1)
+    assert torch.equal(packets.nearest_of(o, d, vertices, mesh.faces, every), theirs)
+    half = torch.where(torch.rand(every.shape, generator=g) < 0.5, every, -1)
+    pick = packets.nearest_of(o, d, vertices, mesh.faces, half)
+    for i in range(0, len(o), 97):
+        allowed = half[i][half[i] >= 0]
+        best = brute_force_search(o[i:i + 1], d[i:i + 1], mesh.triangles.detach()[allowed])
+        assert int(pick[i]) == (int(allowed[best]) if int(best) >= 0 else -1)

@@ -200,7 +200,7 @@ class EmbreeIndex:
         dtype, `vertices` its vertices in that dtype and `corners` its faces (tensors)."""
         o, d, rows = origin.contiguous().numpy(), direction.contiguous().numpy(), faces.numpy()
         v, c = vertices.contiguous().numpy(), corners.contiguous().numpy()
-        ulps = v.dtype.type(kernels.SELF_HIT_ULPS * torch.finfo(vertices.dtype).eps)
+        ulps = packets._ulps(vertices)
         self._split(o, d, None, lambda oo, dd, order, limits, sl: self.packets.intersect(
             oo, dd, order, limits, rows, v, c, ulps, margin, self.scale, JITTER, [x[sl] for x in out]))
 
@@ -305,6 +305,8 @@ def _ring_search(mesh, origin, direction, vertices, index):
     slot = start[..., None] + torch.arange(width, device=index.device)  # [k, 3, width]
     valid = torch.arange(width, device=index.device) < count[..., None]
     ring = torch.where(valid, faces_of[slot.clamp(max=faces_of.numel() - 1)], torch.full_like(slot, -1)).reshape(index.shape[0], -1)
+    if packets.available() and origin.device.type == "cpu":  # the same search, compiled
+        return packets.nearest_of(origin, direction, vertices, mesh.faces, ring)
     chosen = vertices[mesh.faces[ring.clamp(min=0)]]
     t, _, hit = kernels.triangle_intersect(origin[:, None], direction[:, None], chosen[:, :, 0], chosen[:, :, 1], chosen[:, :, 2])
     t = torch.where(hit & (ring >= 0), t, torch.full_like(t, float("inf")))
@@ -320,6 +322,8 @@ def _exact_search(mesh, origin, direction):
     bounding sphere the ray's line passes through, else with the BVH."""
     if origin.shape[0] * len(mesh) <= (1 << 24) or len(mesh) <= 64:
         centre, radius = mesh.bounding_spheres(origin.dtype)
+        if packets.available() and origin.device.type == "cpu":  # the same search, compiled
+            return packets.nearest_all(origin, direction, mesh.vertices.detach().to(origin.dtype), mesh.faces, centre, radius)
         return sphere_filtered_search(origin, direction, mesh.triangles.detach().to(origin.dtype), centre, radius)
     return mesh.bvh(origin.dtype).search(origin, direction)
 

@@ -173,6 +173,28 @@ class PacketScene:
                          1.0 / self.extent if self.extent > 0 else 0.0, float(mode)))
 
 
+def nearest_of(origin, direction, vertices, corners, choices):
+    """`_nearest_of` on tensors: the kernel's nearest face per ray among its row of
+    `choices` (-1: none), compiled."""
+    ulps = _ulps(vertices)
+    return torch.from_numpy(_nearest_of(origin.contiguous().numpy(), direction.contiguous().numpy(),
+                                        vertices.contiguous().numpy(), corners.contiguous().numpy(), ulps,
+                                        choices.contiguous().numpy()))
+
+
+def nearest_all(origin, direction, vertices, corners, centre, radius):
+    """`_nearest_all` on tensors: the kernel's nearest face per ray, compiled."""
+    return torch.from_numpy(_nearest_all(origin.contiguous().numpy(), direction.contiguous().numpy(),
+                                         vertices.contiguous().numpy(), corners.contiguous().numpy(), _ulps(vertices),
+                                         centre.contiguous().numpy(), radius.contiguous().numpy()))
+
+
+def _ulps(vertices):
+    """The kernel's self-hit bound factor, SELF_HIT_ULPS * eps, in the vertices' dtype."""
+    from .. import kernels
+    return np.dtype(str(vertices.dtype).replace("torch.", "")).type(kernels.SELF_HIT_ULPS * torch.finfo(vertices.dtype).eps)
+
+
 def backward(*arrays):
     """`_backward` (see there): the gradients of a fused hit record, numpy arrays."""
     _backward(*arrays)
@@ -358,6 +380,12 @@ if numba is not None:
         bit: tests/test_packets.py): `(hit, near)`, near where all three barycentric
         weights are at least 0 (the ray passes inside the triangle, whether or not the
         hit counts). `ulps` is SELF_HIT_ULPS * eps in the rays' dtype."""
+        hit, near, _ = _woop_t(ox, oy, oz, dx, dy, dz, vertices, a, b, c, ulps)
+        return hit, near
+
+    @numba.njit(nogil=True, cache=True, inline="always")
+    def _woop_t(ox, oy, oz, dx, dy, dz, vertices, a, b, c, ulps):
+        """`_woop` and the kernel's t (+inf where it is no hit)."""
         one = ulps / ulps  # 1 in the dtype
         adx, ady, adz = abs(dx), abs(dy), abs(dz)
         kz = 0  # the largest |component|, the first of equals (as argmax)
@@ -392,7 +420,47 @@ if numba is not None:
             near = u / det >= 0 and v / det >= 0 and w / det >= 0
         else:  # safe_divide gives 0 (and NaN stays NaN)
             near = u - u >= 0 and v - v >= 0 and w - w >= 0
-        return hit, near
+        return hit, near, (t if hit else np.inf)
+
+    @numba.njit(nogil=True, cache=True)
+    def _nearest_of(origin, direction, vertices, corners, ulps, choices):
+        """The kernel's nearest face per ray among its row of `choices [k, w]` (-1: none
+        there), ties to the lowest index; -1 where none is hit."""
+        best = np.full(origin.shape[0], -1, np.int64)
+        for i in range(origin.shape[0]):
+            near_t = np.inf
+            for j in range(choices.shape[1]):
+                f = choices[i, j]
+                if f < 0:
+                    continue
+                hit, _, t = _woop_t(origin[i, 0], origin[i, 1], origin[i, 2], direction[i, 0], direction[i, 1],
+                                    direction[i, 2], vertices, corners[f, 0], corners[f, 1], corners[f, 2], ulps)
+                if hit and (t < near_t or (t == near_t and f < best[i])):
+                    near_t, best[i] = t, f
+        return best
+
+    @numba.njit(nogil=True, cache=True)
+    def _nearest_all(origin, direction, vertices, corners, ulps, centre, radius):
+        """The kernel's nearest face per ray (-1: none), ties to the lowest index, testing
+        the faces whose bounding sphere (`centre`, `radius`, widened) the ray's line meets
+        in front of its start or around it."""
+        best = np.full(origin.shape[0], -1, np.int64)
+        for i in range(origin.shape[0]):
+            ox, oy, oz = origin[i, 0], origin[i, 1], origin[i, 2]
+            dx, dy, dz = direction[i, 0], direction[i, 1], direction[i, 2]
+            length = np.sqrt(dx * dx + dy * dy + dz * dz)
+            ux, uy, uz = dx / length, dy / length, dz / length
+            near_t = np.inf
+            for f in range(corners.shape[0]):
+                rx, ry, rz = centre[f, 0] - ox, centre[f, 1] - oy, centre[f, 2] - oz
+                along = rx * ux + ry * uy + rz * uz
+                r = radius[f]
+                if not (rx * rx + ry * ry + rz * rz - along * along <= r * r and along >= -r):
+                    continue
+                hit, _, t = _woop_t(ox, oy, oz, dx, dy, dz, vertices, corners[f, 0], corners[f, 1], corners[f, 2], ulps)
+                if hit and (t < near_t or (t == near_t and f < best[i])):
+                    near_t, best[i] = t, f
+        return best
 
 
     @numba.njit(nogil=True, cache=True)
