@@ -10,9 +10,9 @@ lie within a spread (a fraction of the mesh's size) of its. For each angle and s
 same rays are traced with every packet together (Embree's coherent flag) and with every
 packet ray by ray; the table gives together / ray by ray (< 1: together is faster), the
 best of `--rounds`, for the icosphere (327,680 triangles) and the seed's render scene
-(3,201 triangles, the rays scaled to its size). Then the sort: scattered rays (angle and
-spread as large as they get) traced as they come and in `_morton_order`, with the
-order's own cost.
+(3,201 triangles, the rays scaled to its size). Then the sort: bench_mitsuba.py's scattered
+rays on icospheres of 5,120 to 327,680 faces, traced as they come and in `_morton_order`,
+with the order's own cost.
 """
 import argparse
 import math
@@ -79,8 +79,6 @@ def main():
     angles = (0.0, 0.01, 0.03, 0.05, 0.1, 0.3)
     spreads = (0.0, 0.01, 0.05, 0.2)
     none = np.empty(0, np.int64)
-    names = ("COHERENT_ANGLE", "COHERENT_SPREAD", "COHERENT_WIDTH")
-    saved = [getattr(packets, n) for n in names]
     for name, mesh in meshes.items():
         scene = mesh.embree().packets
         lo, hi = mesh.bounds()
@@ -95,22 +93,33 @@ def main():
             for spread in spreads:
                 o, d = beams(args.rays, angle, spread, centre, radius, g)
                 timing = {}
-                for label, flag in (("together", 1e30), ("one", -1.0)):
-                    for n in names:
-                        setattr(packets, n, flag)
+                for label, flag in (("together", True), ("one", False)):
+                    packets.TOGETHER = flag
                     scene.query(o, d, none, scene.limits(), prim)
                     timing[label] = best(lambda: scene.query(o, d, none, scene.limits(), prim), args.rounds)
                 cells.append(f"{timing['together'] / timing['one']:.2f}")
             print(f"| {angle:g} | " + " | ".join(cells) + " |", flush=True)
-        for n, value in zip(names, saved):
-            setattr(packets, n, value)
-        o, d = beams(args.rays, math.pi, 1.0, centre, radius, g)
-        as_they_come = best(lambda: scene.query(o, d, none, scene.limits(), prim), args.rounds)
-        sort = best(lambda: packets._morton_order(o, d), args.rounds)
-        order = packets._morton_order(o, d)
-        ordered = best(lambda: scene.query(o, d, order, scene.limits(), prim), args.rounds)
-        print(f"scattered rays: as they come {as_they_come * 1e3:.1f} ms; sorted {ordered * 1e3:.1f} ms "
-              f"+ the order {sort * 1e3:.1f} ms = {(ordered + sort) / as_they_come:.2f}x")
+        packets.TOGETHER = None
+    print("\nScattered rays (bench_mitsuba.py's), ray by ray, as they come and sorted (`_morton_order`, its time included):")
+    print("| faces | rays | as they come | sorted | sorted / as they come |")
+    print("|---|---|---|---|---|")
+    none = np.empty(0, np.int64)
+    for level in (4, 5, 6, 7):
+        v, f = icosphere(level, dtype=torch.float32)
+        scene = Mesh(v, f).embree().packets
+        for n in (1 << 16, 1 << 18, 1 << 20):
+            g = torch.Generator().manual_seed(0)
+            o = torch.randn(n, 3, generator=g)
+            o = (o / o.norm(dim=1, keepdim=True) * 3).numpy()
+            d = (torch.rand(n, 3, generator=g) * 2 - 1).numpy() * 0.8 - o
+            d = d / np.linalg.norm(d, axis=1, keepdims=True)
+            prim = np.empty(n, np.int64)
+            plain = best(lambda: scene.query(o, d, none, scene.limits(0), prim), args.rounds)
+            sort = best(lambda: packets._morton_order(o, d), args.rounds)
+            order = packets._morton_order(o, d)
+            ordered = best(lambda: scene.query(o, d, order, scene.limits(0), prim), args.rounds)
+            print(f"| {len(f):,} | {n:,} | {plain * 1e3:.1f} ms | {(ordered + sort) * 1e3:.1f} ms | "
+                  f"{(ordered + sort) / plain:.2f}x |", flush=True)
     print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
 
 

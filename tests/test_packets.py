@@ -34,8 +34,7 @@ def camera_rays(side, dtype=torch.float64):
 
 def force(monkeypatch, together):
     """Every packet traced together, or every one ray by ray."""
-    for name in ("COHERENT_ANGLE", "COHERENT_SPREAD", "COHERENT_WIDTH"):
-        monkeypatch.setattr(packets, name, 1e30 if together else -1.0)
+    monkeypatch.setattr(packets, "TOGETHER", together)
 
 
 def assert_same_hits(a, b, rtol):
@@ -81,6 +80,7 @@ def test_a_camera_row_is_coherent_and_a_cone_of_the_same_angle_is_not():
     the same, then spread sideways."""
     scene = Mesh(*icosphere(1)).embree().packets
     limits = scene.limits(2)
+    assert scene.limits()[4] == 2 and scene.limits(0)[4] == 0
     g = np.random.default_rng(0)
     row = np.stack((np.linspace(-0.04, 0.04, 16), np.zeros(16), np.ones(16)), 1)
     cone = np.concatenate((np.zeros((1, 3)), g.uniform(-0.04, 0.04, (15, 3)))) + [0, 0, 1]
@@ -101,9 +101,10 @@ def test_a_camera_row_is_coherent_and_a_cone_of_the_same_angle_is_not():
     assert not coherent(start, bad)
 
 
-def test_plan_sorts_scattered_rays_and_keeps_a_camera_s():
+def test_plan_sorts_scattered_rays_and_keeps_a_camera_s(monkeypatch):
     v, f = icosphere(3)
     scene = Mesh(v, f).embree().packets
+    monkeypatch.setattr(packets, "SORT_FACES", 0)  # (a small mesh, to keep the test short)
     o, d = camera_rays(300, torch.float32)  # 90,000 rays in rows
     order, limits = scene.plan(o.numpy(), d.numpy())
     assert order is None and limits[4] == 1  # all together
@@ -118,6 +119,8 @@ def test_plan_sorts_scattered_rays_and_keeps_a_camera_s():
     # Few rays are traced as they come.
     order, limits = scene.plan(o.numpy()[:1000], d.numpy()[:1000])
     assert order is None and limits[4] == 0  # each ray by itself
+    monkeypatch.setattr(packets, "SORT_FACES", len(f) + 1)  # on a small mesh they are not sorted
+    assert scene.plan(o.numpy(), d.numpy())[0] is None
     # Half camera rows, half scattered: each packet as its rays say.
     oc, dc = camera_rays(100, torch.float32)
     mixed = [np.concatenate((a.numpy(), b.numpy()[:10000])) for a, b in ((oc, o), (dc, d))]
@@ -132,6 +135,7 @@ def test_sorted_coherent_and_one_by_one_paths_agree_with_the_torch_search(dtype,
     rays = Rays(o, d)
     with torch.no_grad():
         reference = mesh.intersect(rays, backend="torch")
+        monkeypatch.setattr(packets, "SORT_FACES", 0)
         sorted_ = mesh.intersect(rays)
         monkeypatch.setattr(packets, "SORT_BELOW", 1 << 40)
         plain = mesh.intersect(rays)

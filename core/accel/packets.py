@@ -41,10 +41,15 @@ except ImportError:  # pragma: no cover
 COHERENT_ANGLE = 0.1
 COHERENT_SPREAD = 0.1
 COHERENT_WIDTH = 0.02
+# None: each query decides as above; True or False: every packet together, or none.
+TOGETHER = None
 
 WIDTH = 16  # rays per packet (rtcIntersect16)
-# Fewer rays than this are traced as they come (sorting them would cost more than it saves).
+# Rays are sorted (`PacketScene.plan`) only when there are at least SORT_BELOW of them and
+# the mesh has at least SORT_FACES faces: below that Embree's hierarchy stays in cache
+# anyway and the sort costs more than it saves (benchmarks/bench_packets.py).
 SORT_BELOW = 1 << 16
+SORT_FACES = 1 << 17
 # The words of an RTCRayHit16 (Embree 4, rtcore_ray.h), each WIDTH wide: the ray
 # org_x org_y org_z tnear dir_x dir_y dir_z time tfar mask id flags, then the hit
 # Ng_x Ng_y Ng_z u v primID geomID instID[1] instPrimID[1].
@@ -126,6 +131,7 @@ class PacketScene:
         error = lib.rtcGetDeviceError(lib.device)
         if error:  # pragma: no cover - out of memory and the like
             raise RuntimeError(f"Embree could not build the scene (RTCError {error})")
+        self.faces = len(faces)
         finite = vertices[np.isfinite(vertices).all(1)]
         self.extent = float((finite.max(0) - finite.min(0)).max()) if len(finite) else 0.0
 
@@ -138,16 +144,18 @@ class PacketScene:
         """How to trace the rays: `(order, limits)`. `limits` says which packets go
         together (see `limits`): all, none, or each as its own rays say, from a sample of
         256 packets (at least 90 %, at most 10 % or between coherent). `order` is None (as
-        they come), or, for at least `SORT_BELOW` rays of which at most half of the sample's
-        packets are coherent, `_morton_order` (rays near in start point and direction
-        together), which keeps the hierarchy's nodes in cache: 1.6x faster for rays going
-        everywhere."""
+        they come), or, for at least `SORT_BELOW` rays on a mesh of at least `SORT_FACES`
+        faces, of which at most half of the sample's packets are coherent, `_morton_order`
+        (rays near in start point and direction together), which keeps the hierarchy's
+        nodes in cache: 0.83x to 0.89x the time on 327,680 faces, sort included."""
         share = _coherent_share(origin, direction, self.limits(2), 256) if origin.shape[0] else 0.0
         mode = 1 if share >= 0.9 else 0 if share <= 0.1 else 2
+        if TOGETHER is not None:
+            mode = int(TOGETHER)
         order = None
-        if origin.shape[0] >= SORT_BELOW and share <= 0.5:
+        if origin.shape[0] >= SORT_BELOW and self.faces >= SORT_FACES and share <= 0.5:
             order = _morton_order(origin, direction)
-            mode = 2  # neighbours now, which may be coherent
+            mode = 2 if TOGETHER is None else mode  # neighbours now, which may be coherent
         return order, self.limits(mode)
 
     def query(self, origin, direction, order, limits, prim, tfar=None, jitter=0.0, scale=0.0):
@@ -165,10 +173,13 @@ class PacketScene:
         _fused(self.scene, origin, direction, order, faces, vertices, corners, ulps, float(margin), float(scale),
                float(jitter), limits, *out)
 
-    def limits(self, mode=2):
+    def limits(self, mode=None):
         """`_coherent`'s limits: COHERENT_ANGLE, COHERENT_WIDTH, COHERENT_SPREAD,
         1 / the mesh's size; then the mode: 0 every packet ray by ray, 1 every packet
-        together, 2 each packet as `_coherent` finds it."""
+        together, 2 each packet as `_coherent` finds it (the default: 2, or as
+        `TOGETHER` says)."""
+        if mode is None:
+            mode = 2 if TOGETHER is None else int(TOGETHER)
         return np.array((COHERENT_ANGLE, COHERENT_WIDTH, COHERENT_SPREAD,
                          1.0 / self.extent if self.extent > 0 else 0.0, float(mode)))
 
