@@ -101,7 +101,7 @@ def main():
             print(f"| {angle:g} | " + " | ".join(cells) + " |", flush=True)
         packets.TOGETHER = None
     print("\nScattered rays (bench_mitsuba.py's), ray by ray, as they come and sorted (`_morton_order`, its time included):")
-    print("| faces | rays | as they come | sorted | sorted / as they come |")
+    print("\n| faces | rays | as they come | sorted | sorted / as they come |")
     print("|---|---|---|---|---|")
     none = np.empty(0, np.int64)
     for level in (4, 5, 6, 7):

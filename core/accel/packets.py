@@ -30,7 +30,7 @@ try:  # pragma: no cover - depends on the environment
     import llvmlite.binding as _llvm
     import numba
     from numba import types as _nt
-except ImportError:  # pragma: no cover
+except Exception:  # pragma: no cover - missing, or not importable here (say, in another numpy's process)
     numba = None
 
 # A packet is traced together ("coherent") when its unit directions lie within
@@ -84,8 +84,12 @@ def _load():
     if path is None:  # pragma: no cover - a wheel laid out differently
         _lib = False
         return False
-    lib = ctypes.CDLL(path)
-    _llvm.load_library_permanently(path)
+    try:
+        lib = ctypes.CDLL(path)
+        _llvm.load_library_permanently(path)
+    except (OSError, RuntimeError):  # pragma: no cover - a library that does not load here
+        _lib = False
+        return False
     p, i, u, z = ctypes.c_void_p, ctypes.c_int, ctypes.c_uint, ctypes.c_size_t
     for name, res, args in (("rtcNewDevice", p, [ctypes.c_char_p]), ("rtcNewScene", p, [p]),
                             ("rtcSetSceneFlags", None, [p, i]), ("rtcSetSceneBuildQuality", None, [p, i]),
