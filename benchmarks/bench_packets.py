@@ -115,8 +115,8 @@ def main():
             d = d / np.linalg.norm(d, axis=1, keepdims=True)
             prim = np.empty(n, np.int64)
             plain = best(lambda: scene.query(o, d, none, scene.limits(0), prim), args.rounds)
-            sort = best(lambda: packets._morton_order(o, d), args.rounds)
-            order = packets._morton_order(o, d)
+            sort = best(lambda: packets.compiled()._morton_order(o, d), args.rounds)
+            order = packets.compiled()._morton_order(o, d)
             ordered = best(lambda: scene.query(o, d, order, scene.limits(0), prim), args.rounds)
             print(f"| {len(f):,} | {n:,} | {plain * 1e3:.1f} ms | {(ordered + sort) * 1e3:.1f} ms | "
                   f"{(ordered + sort) / plain:.2f}x |", flush=True)

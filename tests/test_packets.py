@@ -13,6 +13,7 @@ from core.accel import packets
 from core.geometry import icosphere
 
 pytestmark = pytest.mark.skipif(not packets.available(), reason="Embree packets need numba and embreex")
+K = packets.compiled()  # the compiled loops (core.accel._compiled)
 
 
 def scattered_rays(n, dtype=torch.float64, seed=0, radius=3.0, target=0.8):
@@ -88,8 +89,8 @@ def test_a_camera_row_is_coherent_and_a_cone_of_the_same_angle_is_not():
     start = np.zeros((16, 3)) + [0, 0, -3]
 
     def coherent(o, d):
-        ray, iray, valid, _ = packets._buffers()
-        return packets._load_packet(ray, iray, valid, o.astype(np.float32), d.astype(np.float32), 0, 16, 0.0, 0.0, limits)
+        ray, iray, valid, _ = K._buffers()
+        return K._load_packet(ray, iray, valid, o.astype(np.float32), d.astype(np.float32), 0, 16, 0.0, 0.0, limits)
     assert coherent(start, row)
     assert not coherent(start, cone)
     spread = start + np.stack((np.zeros(16), np.linspace(0, 1, 16), np.zeros(16)), 1) * 0.05 * scene.extent
@@ -278,7 +279,7 @@ def test_two_threads_give_the_same_gradients_as_one():
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_the_compiled_kernel_is_the_torch_kernel_bit_for_bit(dtype):
-    """`packets._woop` against `kernels.triangle_intersect` on 200,000 rays: aimed at
+    """`_compiled._woop` against `kernels.triangle_intersect` on 200,000 rays: aimed at
     edge points, vertices and inside points, some starting on the triangle, some in random
     directions; the same hits and the same 'passes inside' answers on every ray."""
     import numba
@@ -288,7 +289,7 @@ def test_the_compiled_kernel_is_the_torch_kernel_bit_for_bit(dtype):
     @numba.njit
     def judge(o, d, vertices, ulps, hit, near):
         for i in range(o.shape[0]):
-            hit[i], near[i] = packets._woop(o[i, 0], o[i, 1], o[i, 2], d[i, 0], d[i, 1], d[i, 2], vertices,
+            hit[i], near[i] = K._woop(o[i, 0], o[i, 1], o[i, 2], d[i, 0], d[i, 1], d[i, 2], vertices,
                                             3 * i, 3 * i + 1, 3 * i + 2, ulps)
 
     g = torch.Generator().manual_seed(15)

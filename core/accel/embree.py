@@ -195,7 +195,7 @@ class EmbreeIndex:
 
     def intersect(self, origin, direction, faces, vertices, corners, margin, out):
         """Embree's face per ray, the second phase and the kernel where it is needed, in
-        one pass (`packets._fused`): fills `out` = (index, t, point, normal, mask, front,
+        one pass (`_compiled._fused`): fills `out` = (index, t, point, normal, mask, front,
         status), numpy arrays; `faces` is `packets.face_rows` of the mesh in the rays'
         dtype, `vertices` its vertices in that dtype and `corners` its faces (tensors)."""
         o, d, rows = origin.contiguous().numpy(), direction.contiguous().numpy(), faces.numpy()

@@ -25,13 +25,7 @@ import os
 import numpy as np
 import torch
 
-try:  # pragma: no cover - depends on the environment
-    import embreex
-    import llvmlite.binding as _llvm
-    import numba
-    from numba import types as _nt
-except Exception:  # pragma: no cover - missing, or not importable here (say, in another numpy's process)
-    numba = None
+_k = None  # the compiled loops (core.accel._compiled), once loaded
 
 # A packet is traced together ("coherent") when its unit directions lie within
 # COHERENT_ANGLE of its first ray's and its start points within COHERENT_SPREAD (a
@@ -60,7 +54,7 @@ _INVALID = 0xFFFFFFFF
 _lib = None
 
 
-def _library_path():
+def _library_path(embreex):
     """Embree's shared library as shipped by embreex (next to it, as auditwheel or
     delocate put it), or None."""
     base = os.path.dirname(os.path.abspath(embreex.__file__))
@@ -73,22 +67,25 @@ def _library_path():
 
 
 def _load():
-    """Load Embree for ctypes and for numba's linker; False if it cannot be."""
-    global _lib
+    """Load Embree for ctypes and for numba's linker, then the compiled loops; False if
+    any of it cannot be (numba or embreex missing, or not importable here)."""
+    global _lib, _k
     if _lib is not None:
         return _lib is not False
-    if numba is None:
-        _lib = False
+    _lib = False
+    try:
+        import embreex
+        import llvmlite.binding as llvm
+    except Exception:  # pragma: no cover - depends on the environment
         return False
-    path = _library_path()
+    path = _library_path(embreex)
     if path is None:  # pragma: no cover - a wheel laid out differently
-        _lib = False
         return False
     try:
         lib = ctypes.CDLL(path)
-        _llvm.load_library_permanently(path)
-    except (OSError, RuntimeError):  # pragma: no cover - a library that does not load here
-        _lib = False
+        llvm.load_library_permanently(path)
+        from . import _compiled
+    except Exception:  # pragma: no cover - a library or a numba that does not load here
         return False
     p, i, u, z = ctypes.c_void_p, ctypes.c_int, ctypes.c_uint, ctypes.c_size_t
     for name, res, args in (("rtcNewDevice", p, [ctypes.c_char_p]), ("rtcNewScene", p, [p]),
@@ -100,8 +97,14 @@ def _load():
         fn = getattr(lib, name)
         fn.restype, fn.argtypes = res, args
     lib.device = lib.rtcNewDevice(None)
-    _lib = lib
+    _lib, _k = lib, _compiled
     return True
+
+
+def compiled():
+    """The compiled loops (`core.accel._compiled`), loading them if need be (None if they
+    cannot be)."""
+    return _k if _load() else None
 
 
 def available():
@@ -152,13 +155,13 @@ class PacketScene:
         faces, of which at most half of the sample's packets are coherent, `_morton_order`
         (rays near in start point and direction together), which keeps the hierarchy's
         nodes in cache: 0.83x to 0.89x the time on 327,680 faces, sort included."""
-        share = _coherent_share(origin, direction, self.limits(2), 256) if origin.shape[0] else 0.0
+        share = _k._coherent_share(origin, direction, self.limits(2), 256) if origin.shape[0] else 0.0
         mode = 1 if share >= 0.9 else 0 if share <= 0.1 else 2
         if TOGETHER is not None:
             mode = int(TOGETHER)
         order = None
         if origin.shape[0] >= SORT_BELOW and self.faces >= SORT_FACES and share <= 0.5:
-            order = _morton_order(origin, direction)
+            order = _k._morton_order(origin, direction)
             mode = 2 if TOGETHER is None else mode  # neighbours now, which may be coherent
         return order, self.limits(mode)
 
@@ -168,13 +171,13 @@ class PacketScene:
         `order` and `limits` from `plan` (an empty order: as they come); with `jitter` > 0
         each ray starts `jitter * max(|origin|_inf, scale)` sideways."""
         want = tfar is not None
-        _query(self.scene, origin, direction, order, prim, tfar if want else np.empty(0, np.float32), want,
+        _k._query(self.scene, origin, direction, order, prim, tfar if want else np.empty(0, np.float32), want,
                float(jitter), float(scale), limits)
 
     def intersect(self, origin, direction, order, limits, faces, vertices, corners, ulps, margin, scale, jitter, out):
         """The query and the second phase, the kernel where it is needed, in one pass:
         see `_fused`."""
-        _fused(self.scene, origin, direction, order, faces, vertices, corners, ulps, float(margin), float(scale),
+        _k._fused(self.scene, origin, direction, order, faces, vertices, corners, ulps, float(margin), float(scale),
                float(jitter), limits, *out)
 
     def limits(self, mode=None):
@@ -192,14 +195,14 @@ def nearest_of(origin, direction, vertices, corners, choices):
     """`_nearest_of` on tensors: the kernel's nearest face per ray among its row of
     `choices` (-1: none), compiled."""
     ulps = _ulps(vertices)
-    return torch.from_numpy(_nearest_of(origin.contiguous().numpy(), direction.contiguous().numpy(),
+    return torch.from_numpy(_k._nearest_of(origin.contiguous().numpy(), direction.contiguous().numpy(),
                                         vertices.contiguous().numpy(), corners.contiguous().numpy(), ulps,
                                         choices.contiguous().numpy()))
 
 
 def nearest_all(origin, direction, vertices, corners, centre, radius):
     """`_nearest_all` on tensors: the kernel's nearest face per ray, compiled."""
-    return torch.from_numpy(_nearest_all(origin.contiguous().numpy(), direction.contiguous().numpy(),
+    return torch.from_numpy(_k._nearest_all(origin.contiguous().numpy(), direction.contiguous().numpy(),
                                          vertices.contiguous().numpy(), corners.contiguous().numpy(), _ulps(vertices),
                                          centre.contiguous().numpy(), radius.contiguous().numpy()))
 
@@ -212,7 +215,7 @@ def _ulps(vertices):
 
 def backward(*arrays):
     """`_backward` (see there): the gradients of a fused hit record, numpy arrays."""
-    _backward(*arrays)
+    _k._backward(*arrays)
 
 
 def face_rows(v0, n, a1, a2, unit):
@@ -226,404 +229,3 @@ def face_rows(v0, n, a1, a2, unit):
     rows = raw[skip:skip + count * 16].view(count, 16)
     torch.cat((v0, n, a1, a2, unit, v0.new_zeros(count, 1)), 1, out=rows)
     return rows
-
-
-if numba is not None:
-    _P = _nt.uintp
-    _rtc_intersect16 = _nt.ExternalFunction("rtcIntersect16", _nt.void(_P, _P, _P, _P))
-
-    @numba.njit(nogil=True, cache=True)
-    def _buffers():
-        raw = np.zeros(WIDTH * _WORDS + 16, np.float32)
-        off = ((64 - raw.ctypes.data % 64) % 64) // 4  # RTCRayHit16 is 64-byte aligned
-        ray = raw[off:off + WIDTH * _WORDS]
-        args = np.zeros(8, np.uint32)  # RTCIntersectArguments: flags, feature mask, 3 null pointers
-        args[0] = 1 << 16  # RTC_RAY_QUERY_FLAG_COHERENT
-        args[1] = 0xFFFFFFFF  # RTC_FEATURE_FLAG_ALL
-        return ray, ray.view(np.uint32), np.zeros(WIDTH, np.int32), args
-
-    @numba.njit(nogil=True, cache=True, inline="always")
-    def _load_packet(ray, iray, valid, origin, direction, lo, n, jitter, scale, limits):
-        """Fill the packet with rays lo..lo+n (moved sideways by `jitter`); whether it is
-        coherent (`_coherent`)."""
-        for k in range(WIDTH):
-            if k >= n:
-                valid[k] = 0
-                continue
-            r = lo + k
-            ox, oy, oz = np.float32(origin[r, 0]), np.float32(origin[r, 1]), np.float32(origin[r, 2])
-            dx, dy, dz = np.float32(direction[r, 0]), np.float32(direction[r, 1]), np.float32(direction[r, 2])
-            if jitter > 0:
-                # sideways by a fixed direction (the one less aligned with the ray)
-                along = abs(dx * np.float32(0.48507125) + dy * np.float32(0.72760688) + dz * np.float32(0.48507125))
-                shift = np.float32(max(max(abs(ox), abs(oy)), max(abs(oz), scale)) * jitter)
-                if along < 0.75:
-                    ox += shift * np.float32(0.48507125)
-                    oy += shift * np.float32(0.72760688)
-                    oz += shift * np.float32(0.48507125)
-                else:
-                    ox -= shift * np.float32(0.6)
-                    oz += shift * np.float32(0.8)
-            ray[k], ray[WIDTH + k], ray[2 * WIDTH + k], ray[3 * WIDTH + k] = ox, oy, oz, 0.0
-            ray[4 * WIDTH + k], ray[5 * WIDTH + k], ray[6 * WIDTH + k], ray[7 * WIDTH + k] = dx, dy, dz, 0.0
-            ray[_TFAR * WIDTH + k] = np.inf
-            iray[_MASK * WIDTH + k] = _INVALID
-            iray[_ID * WIDTH + k] = 0
-            iray[_FLAGS * WIDTH + k] = 0
-            iray[_GEOM * WIDTH + k] = _INVALID
-            valid[k] = -1
-        return _coherent(ray, n, limits) if limits[4] == 2 else limits[4] == 1
-
-    @numba.njit(nogil=True, cache=True, inline="always")
-    def _coherent(ray, n, limits):
-        """Whether to trace the packet together: its unit directions and its start points
-        (in units of the mesh's size, `limits[3]` its inverse) each lie within
-        `limits[0]` / `limits[2]` of the first ray's and within `limits[1]` of the line
-        from the first ray's to the last's (a row of camera rays is long and thin, rays
-        scattered in a cone as wide as long). NaN is never coherent."""
-        last = n - 1
-        for at, lim, wid, unit in ((4, limits[0], limits[1], True), (0, limits[2], limits[1], False)):
-            scale = 1.0 if unit else limits[3]
-            x0, y0, z0 = ray[at * WIDTH], ray[(at + 1) * WIDTH], ray[(at + 2) * WIDTH]
-            x1, y1, z1 = ray[at * WIDTH + last], ray[(at + 1) * WIDTH + last], ray[(at + 2) * WIDTH + last]
-            if unit:
-                i0 = 1.0 / np.sqrt(x0 * x0 + y0 * y0 + z0 * z0)
-                i1 = 1.0 / np.sqrt(x1 * x1 + y1 * y1 + z1 * z1)
-                x0, y0, z0, x1, y1, z1 = x0 * i0, y0 * i0, z0 * i0, x1 * i1, y1 * i1, z1 * i1
-            ax, ay, az = (x1 - x0) * scale, (y1 - y0) * scale, (z1 - z0) * scale
-            aa = ax * ax + ay * ay + az * az
-            if not aa <= lim * lim:
-                return False
-            ia = 1.0 / aa if aa > 0 else 0.0
-            for k in range(1, last):
-                x, y, z = ray[at * WIDTH + k], ray[(at + 1) * WIDTH + k], ray[(at + 2) * WIDTH + k]
-                if unit:
-                    ik = 1.0 / np.sqrt(x * x + y * y + z * z)
-                    x, y, z = x * ik, y * ik, z * ik
-                x, y, z = (x - x0) * scale, (y - y0) * scale, (z - z0) * scale
-                xx = x * x + y * y + z * z
-                s = x * ax + y * ay + z * az
-                # distance from the first ray's within the limit, from the line within the width
-                if not (xx <= lim * lim and xx - s * s * ia <= wid * wid):
-                    return False
-        return True
-
-    @numba.njit(nogil=True, cache=True)
-    def _query(scene, origin, direction, order, prim, tfar, want, jitter, scale, limits):
-        ray, iray, valid, args = _buffers()
-        sorted_ = order.shape[0] > 0
-        if sorted_:  # the rays in that order, read once (independent loads overlap)
-            origin, direction = _gather(origin, order), _gather(direction, order)
-        m = origin.shape[0]
-        for lo in range(0, m, WIDTH):
-            n = min(WIDTH, m - lo)
-            coherent = _load_packet(ray, iray, valid, origin, direction, lo, n, jitter, scale, limits)
-            _rtc_intersect16(valid.ctypes.data, scene, ray.ctypes.data, args.ctypes.data if coherent else 0)
-            for k in range(n):
-                r = order[lo + k] if sorted_ else lo + k
-                hit = iray[_GEOM * WIDTH + k] != _INVALID
-                prim[r] = iray[_PRIM * WIDTH + k] if hit else -1
-                if want:
-                    tfar[r] = ray[_TFAR * WIDTH + k] if hit else np.inf
-
-    @numba.njit(nogil=True, cache=True)
-    def _fused(scene, origin, direction, order, faces, vertices, corners, ulps, margin, scale, jitter, limits,
-               index, t, point, normal, mask, front, status):
-        """Per ray: Embree's face (-1: miss), then on it in the caller's precision the
-        distance t to its plane, the point, the unit normal and the side (front: the ray
-        meets the side the normal points to). A hit clearly inside the face (barycentric
-        weights at least `margin`) and clearly in front of the start is taken; any other
-        is judged by the kernel (`_woop`, on the face's `corners` of `vertices`, with the
-        self-hit bound `ulps`): `status` 0 where the hit stands, else 1 where the kernel
-        rejects it and the ray passes inside the face too near its start (the surface it
-        leaves), 2 where it passes outside (its `mask` false; the caller settles both). A
-        miss: t = inf, point = origin, normal 0, mask and front False, status 0.
-        `faces [F, 16]`: see `face_rows`."""
-        ray, iray, valid, args = _buffers()
-        sorted_ = order.shape[0] > 0
-        if sorted_:  # the rays in that order, read once (independent loads overlap)
-            origin, direction = _gather(origin, order), _gather(direction, order)
-        m = origin.shape[0]
-        reach_k = margin / (1.0 - margin)
-        for lo in range(0, m, WIDTH):
-            n = min(WIDTH, m - lo)
-            coherent = _load_packet(ray, iray, valid, origin, direction, lo, n, jitter, scale, limits)
-            _rtc_intersect16(valid.ctypes.data, scene, ray.ctypes.data, args.ctypes.data if coherent else 0)
-            for k in range(n):
-                j = lo + k
-                r = order[j] if sorted_ else j
-                ox, oy, oz = origin[j, 0], origin[j, 1], origin[j, 2]
-                dx, dy, dz = direction[j, 0], direction[j, 1], direction[j, 2]
-                if iray[_GEOM * WIDTH + k] == _INVALID:
-                    index[r] = -1
-                    t[r] = np.inf
-                    point[r, 0], point[r, 1], point[r, 2] = ox, oy, oz
-                    normal[r, 0], normal[r, 1], normal[r, 2] = 0.0, 0.0, 0.0
-                    mask[r] = False
-                    front[r] = False
-                    status[r] = 0
-                    continue
-                f = iray[_PRIM * WIDTH + k]
-                row = faces[f]
-                index[r] = f
-                den = row[3] * dx + row[4] * dy + row[5] * dz
-                num = row[3] * (row[0] - ox) + row[4] * (row[1] - oy) + row[5] * (row[2] - oz)
-                tt = num / den if den != 0 else den  # 0 in the rays' dtype (the kernel decides)
-                px, py, pz = ox + tt * dx, oy + tt * dy, oz + tt * dz
-                t[r] = tt
-                point[r, 0], point[r, 1], point[r, 2] = px, py, pz
-                normal[r, 0], normal[r, 1], normal[r, 2] = row[12], row[13], row[14]
-                front[r] = den < 0
-                mask[r] = True
-                wx, wy, wz = px - row[0], py - row[1], pz - row[2]
-                u = wx * row[6] + wy * row[7] + wz * row[8]
-                v = wx * row[9] + wy * row[10] + wz * row[11]
-                # clearly in front: see triangles.second_phase (the kernel's self-hit bound)
-                reach = reach_k * (2.0 * max(max(abs(ox), abs(oy)), abs(oz)) + scale)
-                dinf = max(max(abs(dx), abs(dy)), abs(dz))
-                if min(u, v) >= margin and u + v <= 1.0 - margin and tt * dinf > reach:
-                    status[r] = 0
-                    continue
-                hit, near = _woop(ox, oy, oz, dx, dy, dz, vertices, corners[f, 0], corners[f, 1], corners[f, 2], ulps)
-                mask[r] = hit
-                status[r] = 0 if hit else 1 if near else 2
-
-    @numba.njit(nogil=True, cache=True, inline="always")
-    def _woop(ox, oy, oz, dx, dy, dz, vertices, a, b, c, ulps):
-        """`core.kernels.triangle_intersect` for one ray and the triangle of vertices a, b,
-        c, the same operations in the same order and dtype (so the same answer, bit for
-        bit: tests/test_packets.py): `(hit, near)`, near where all three barycentric
-        weights are at least 0 (the ray passes inside the triangle, whether or not the
-        hit counts). `ulps` is SELF_HIT_ULPS * eps in the rays' dtype."""
-        hit, near, _ = _woop_t(ox, oy, oz, dx, dy, dz, vertices, a, b, c, ulps)
-        return hit, near
-
-    @numba.njit(nogil=True, cache=True, inline="always")
-    def _woop_t(ox, oy, oz, dx, dy, dz, vertices, a, b, c, ulps):
-        """`_woop` and the kernel's t (+inf where it is no hit)."""
-        one = ulps / ulps  # 1 in the dtype
-        adx, ady, adz = abs(dx), abs(dy), abs(dz)
-        kz = 0  # the largest |component|, the first of equals (as argmax)
-        if ady > adx:
-            kz = 1
-        if adz > max(adx, ady):
-            kz = 2
-        kx = (kz + 1) % 3
-        ky = (kx + 1) % 3
-        o = (ox, oy, oz)
-        d = (dx, dy, dz)
-        dzk = d[kz]
-        if dzk < 0:  # keep the winding
-            kx, ky = ky, kx
-        sx, sy, sz = d[kx] / dzk, d[ky] / dzk, one / dzk
-        pa = (vertices[a, kx] - o[kx], vertices[a, ky] - o[ky], vertices[a, kz] - o[kz])
-        pb = (vertices[b, kx] - o[kx], vertices[b, ky] - o[ky], vertices[b, kz] - o[kz])
-        pc = (vertices[c, kx] - o[kx], vertices[c, ky] - o[ky], vertices[c, kz] - o[kz])
-        ax, ay, az = pa[0] - sx * pa[2], pa[1] - sy * pa[2], sz * pa[2]
-        bx, by, bz = pb[0] - sx * pb[2], pb[1] - sy * pb[2], sz * pb[2]
-        cx, cy, cz = pc[0] - sx * pc[2], pc[1] - sy * pc[2], sz * pc[2]
-        u = cx * by - cy * bx
-        v = ax * cy - ay * cx
-        w = bx * ay - by * ax
-        inside = (u >= 0 and v >= 0 and w >= 0) or (u <= 0 and v <= 0 and w <= 0)
-        det = u + v + w
-        tsum = u * az + v * bz + w * cz
-        t = tsum / det if det != 0 else tsum - tsum
-        zmax = max(max(abs(az), abs(bz)), abs(cz)) + max(max(abs(ox), abs(oy)), abs(oz)) * abs(sz)
-        hit = inside and det != 0 and t > ulps * zmax
-        if det != 0:
-            near = u / det >= 0 and v / det >= 0 and w / det >= 0
-        else:  # safe_divide gives 0 (and NaN stays NaN)
-            near = u - u >= 0 and v - v >= 0 and w - w >= 0
-        return hit, near, (t if hit else np.inf)
-
-    @numba.njit(nogil=True, cache=True)
-    def _nearest_of(origin, direction, vertices, corners, ulps, choices):
-        """The kernel's nearest face per ray among its row of `choices [k, w]` (-1: none
-        there), ties to the lowest index; -1 where none is hit."""
-        best = np.full(origin.shape[0], -1, np.int64)
-        for i in range(origin.shape[0]):
-            near_t = np.inf
-            for j in range(choices.shape[1]):
-                f = choices[i, j]
-                if f < 0:
-                    continue
-                hit, _, t = _woop_t(origin[i, 0], origin[i, 1], origin[i, 2], direction[i, 0], direction[i, 1],
-                                    direction[i, 2], vertices, corners[f, 0], corners[f, 1], corners[f, 2], ulps)
-                if hit and (t < near_t or (t == near_t and f < best[i])):
-                    near_t, best[i] = t, f
-        return best
-
-    @numba.njit(nogil=True, cache=True)
-    def _nearest_all(origin, direction, vertices, corners, ulps, centre, radius):
-        """The kernel's nearest face per ray (-1: none), ties to the lowest index, testing
-        the faces whose bounding sphere (`centre`, `radius`, widened) the ray's line meets
-        in front of its start or around it."""
-        best = np.full(origin.shape[0], -1, np.int64)
-        for i in range(origin.shape[0]):
-            ox, oy, oz = origin[i, 0], origin[i, 1], origin[i, 2]
-            dx, dy, dz = direction[i, 0], direction[i, 1], direction[i, 2]
-            length = np.sqrt(dx * dx + dy * dy + dz * dz)
-            ux, uy, uz = dx / length, dy / length, dz / length
-            near_t = np.inf
-            for f in range(corners.shape[0]):
-                rx, ry, rz = centre[f, 0] - ox, centre[f, 1] - oy, centre[f, 2] - oz
-                along = rx * ux + ry * uy + rz * uz
-                r = radius[f]
-                if not (rx * rx + ry * ry + rz * rz - along * along <= r * r and along >= -r):
-                    continue
-                hit, _, t = _woop_t(ox, oy, oz, dx, dy, dz, vertices, corners[f, 0], corners[f, 1], corners[f, 2], ulps)
-                if hit and (t < near_t or (t == near_t and f < best[i])):
-                    near_t, best[i] = t, f
-        return best
-
-
-    @numba.njit(nogil=True, cache=True)
-    def _gather(a, order):
-        out = np.empty((order.shape[0], 3), a.dtype)
-        for i in range(order.shape[0]):
-            r = order[i]
-            out[i, 0], out[i, 1], out[i, 2] = a[r, 0], a[r, 1], a[r, 2]
-        return out
-
-    @numba.njit(nogil=True, cache=True)
-    def _coherent_share(origin, direction, limits, samples):
-        """The share of coherent packets among `samples` packets spread over the rays."""
-        ray, iray, valid, _ = _buffers()
-        m = origin.shape[0]
-        packs = (m + WIDTH - 1) // WIDTH
-        step = max(1, packs // samples)
-        seen = hits = 0
-        for p in range(0, packs, step):
-            lo = p * WIDTH
-            hits += _load_packet(ray, iray, valid, origin, direction, lo, min(WIDTH, m - lo), 0.0, 0.0, limits)
-            seen += 1
-        return hits / max(seen, 1)
-
-    @numba.njit(nogil=True, cache=True)
-    def _morton_order(origin, direction):
-        """Rays in the order of a 24-bit Morton code of their start point (in the rays'
-        bounding box) and unit direction, 4 bits per coordinate, by a two-pass radix sort:
-        rays that are near in both are then traced one after the other."""
-        m = origin.shape[0]
-        lo = np.full(3, np.inf)
-        hi = np.full(3, -np.inf)
-        for r in range(m):
-            for j in range(3):
-                x = origin[r, j]
-                if np.isfinite(x):
-                    lo[j] = min(lo[j], x)
-                    hi[j] = max(hi[j], x)
-        scale = np.empty(3)
-        for j in range(3):
-            scale[j] = 15.999 / (hi[j] - lo[j]) if hi[j] > lo[j] else 0.0
-        keys = np.empty(m, np.int64)
-        cell = np.empty(6, np.int64)
-        for r in range(m):
-            dl = np.sqrt(direction[r, 0] ** 2 + direction[r, 1] ** 2 + direction[r, 2] ** 2)
-            for j in range(3):
-                x = (origin[r, j] - lo[j]) * scale[j]
-                cell[j] = int(x) if x >= 0 and x < 16 else 0
-                y = (direction[r, j] / dl + 1.0) * 7.9995 if dl > 0 else 0.0
-                cell[3 + j] = int(y) if y >= 0 and y < 16 else 0
-            key = 0
-            for b in range(3, -1, -1):
-                for j in range(6):
-                    key = (key << 1) | ((cell[j] >> b) & 1)
-            keys[r] = key
-        order = np.arange(m)
-        return _radix(keys, order)
-
-    @numba.njit(nogil=True, cache=True)
-    def _radix(keys, order):
-        """`order` sorted by `keys` (24 bits), stable: two passes of 12 bits."""
-        m = keys.shape[0]
-        k2, o2 = np.empty_like(keys), np.empty_like(order)
-        for shift in (0, 12):
-            count = np.zeros(4097, np.int64)
-            for r in range(m):
-                count[((keys[r] >> shift) & 4095) + 1] += 1
-            for b in range(4096):
-                count[b + 1] += count[b]
-            for r in range(m):
-                bucket = (keys[r] >> shift) & 4095
-                at = count[bucket]
-                k2[at], o2[at] = keys[r], order[r]
-                count[bucket] = at + 1
-            keys, k2 = k2, keys
-            order, o2 = o2, order
-        return order
-
-    @numba.njit(nogil=True, cache=True)
-    def _backward(origin, direction, vertices, faces, index, t, gt, gp, gn, go, gd, gv):
-        """Gradients of the hit record (`_fused`'s t, point = origin + t direction and unit
-        normal, for the faces `index`, -1: a miss) with respect to the ray origins,
-        directions and vertex positions, given those of the outputs `gt [m]`, `gp [m, 3]`,
-        `gn [m, 3]`: added into `go`, `gd` (if not empty) and `gv [V, 3]`. For a face
-        p0 p1 p2, n = (p1 - p0) x (p2 - p0), t = n.(p0 - o) / n.d, so
-        dt/do = -n / n.d, dt/dd = -t n / n.d, dt/dp0 = n / n.d (directly) and
-        dt/dn = (p0 - o - t d) / n.d; d(n / |n|)/dn = (I - u u^T) / |n|; and a gradient G
-        on n = e1 x e2 is e2 x G on e1 and G x e1 on e2. A miss's point is its origin."""
-        m = origin.shape[0]
-        rays = go.shape[0] > 0
-        dirs = gd.shape[0] > 0
-        for r in range(m):
-            f = index[r]
-            if f < 0:
-                if rays:
-                    for j in range(3):
-                        go[r, j] += gp[r, j]
-                continue
-            a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-            p0x, p0y, p0z = np.float64(vertices[a, 0]), np.float64(vertices[a, 1]), np.float64(vertices[a, 2])
-            e1x, e1y, e1z = vertices[b, 0] - p0x, vertices[b, 1] - p0y, vertices[b, 2] - p0z
-            e2x, e2y, e2z = vertices[c, 0] - p0x, vertices[c, 1] - p0y, vertices[c, 2] - p0z
-            nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
-            dx, dy, dz = np.float64(direction[r, 0]), np.float64(direction[r, 1]), np.float64(direction[r, 2])
-            den = nx * dx + ny * dy + nz * dz
-            ln = np.sqrt(nx * nx + ny * ny + nz * nz)
-            tt = np.float64(t[r])
-            gpx, gpy, gpz = np.float64(gp[r, 0]), np.float64(gp[r, 1]), np.float64(gp[r, 2])
-            gx, gy, gz = 0.0, 0.0, 0.0  # the gradient on n
-            if ln > 0:  # the unit normal's share
-                ux, uy, uz = nx / ln, ny / ln, nz / ln
-                gnx, gny, gnz = np.float64(gn[r, 0]), np.float64(gn[r, 1]), np.float64(gn[r, 2])
-                s = gnx * ux + gny * uy + gnz * uz
-                gx, gy, gz = (gnx - s * ux) / ln, (gny - s * uy) / ln, (gnz - s * uz) / ln
-            if rays:
-                go[r, 0] += gpx
-                go[r, 1] += gpy
-                go[r, 2] += gpz
-            if dirs:
-                gd[r, 0] += tt * gpx
-                gd[r, 1] += tt * gpy
-                gd[r, 2] += tt * gpz
-            if den != 0:  # t's share (t is 0, with no gradient, where den is 0)
-                g = (np.float64(gt[r]) + gpx * dx + gpy * dy + gpz * dz) / den
-                ox, oy, oz = np.float64(origin[r, 0]), np.float64(origin[r, 1]), np.float64(origin[r, 2])
-                if rays:
-                    go[r, 0] -= g * nx
-                    go[r, 1] -= g * ny
-                    go[r, 2] -= g * nz
-                if dirs:
-                    gd[r, 0] -= g * tt * nx
-                    gd[r, 1] -= g * tt * ny
-                    gd[r, 2] -= g * tt * nz
-                gx += g * (p0x - ox - tt * dx)
-                gy += g * (p0y - oy - tt * dy)
-                gz += g * (p0z - oz - tt * dz)
-                gv[a, 0] += g * nx
-                gv[a, 1] += g * ny
-                gv[a, 2] += g * nz
-            # n = e1 x e2: e2 x G on e1, G x e1 on e2
-            g1x, g1y, g1z = e2y * gz - e2z * gy, e2z * gx - e2x * gz, e2x * gy - e2y * gx
-            g2x, g2y, g2z = gy * e1z - gz * e1y, gz * e1x - gx * e1z, gx * e1y - gy * e1x
-            gv[b, 0] += g1x
-            gv[b, 1] += g1y
-            gv[b, 2] += g1z
-            gv[c, 0] += g2x
-            gv[c, 1] += g2y
-            gv[c, 2] += g2z
-            gv[a, 0] -= g1x + g2x
-            gv[a, 1] -= g1y + g2y
-            gv[a, 2] -= g1z + g2z

@@ -305,7 +305,7 @@ class Mesh(Surface):
 
 def _fused_forward(mesh, index, origin, direction, vertices, out=None):
     """The hit record by `EmbreeIndex.intersect` (no gradients) and its `status` (see
-    `packets._fused`); points and normals are written into `out [m, 2, 3]` if given."""
+    `_compiled._fused`); points and normals are written into `out [m, 2, 3]` if given."""
     m, dtype = origin.shape[0], origin.dtype
     if out is None:
         out = torch.empty(m, 2, 3, dtype=dtype)
@@ -320,7 +320,7 @@ def _fused_forward(mesh, index, origin, direction, vertices, out=None):
 
 class _FusedHit(torch.autograd.Function):
     """The fused search and second phase with gradients: the forward pass is
-    `_fused_forward`, the backward pass `core.accel.packets._backward` (the derivatives
+    `_fused_forward`, the backward pass `core.accel._compiled._backward` (the derivatives
     of t, point and unit normal with respect to origins, directions and vertices, in
     closed form, added up per vertex in one compiled loop)."""
 
