@@ -30,6 +30,7 @@ the exact torch search. What Embree finds to miss everything is a miss: this dif
 from the torch search only for rays within those few units in the last place of a
 mesh's outline (boundary edges, grazing silhouettes).
 """
+import numpy as np
 import torch
 
 from .. import _checks, kernels
@@ -286,7 +287,9 @@ class Mesh(Surface):
         else:
             hit, status = _fused_forward(self, index, origin.detach(), direction.detach(), vertices.detach(), out)
             graded = False
-        rows = status.nonzero().squeeze(1)
+        # (numpy, on one thread: a torch op this long would wake its OpenMP workers, whose
+        # spinning then takes the cores from the next query's threads)
+        rows = torch.from_numpy(np.flatnonzero(status.numpy()))
         if rows.numel():
             near = status[rows] == 1
             with torch.no_grad():
@@ -337,12 +340,12 @@ class _FusedHit(torch.autograd.Function):
     @staticmethod
     def backward(ctx, gt, gp, gn, *_):
         origin, direction, vertices, t = ctx.saved_tensors
-        gt, gp, gn = (torch.zeros_like(x) if g is None else g.contiguous()
-                      for g, x in zip((gt, gp, gn), (t, origin, origin)))
+        zeros = lambda x: torch.from_numpy(np.zeros(tuple(x.shape), x.numpy().dtype))  # no OpenMP fill
+        gt, gp, gn = (zeros(x) if g is None else g.contiguous() for g, x in zip((gt, gp, gn), (t, origin, origin)))
         need_o, need_d, need_v = ctx.needs_input_grad[:3]
-        go = torch.zeros_like(origin) if need_o else origin.new_empty(0, 3)
-        gd = torch.zeros_like(direction) if need_d else direction.new_empty(0, 3)
-        gv = torch.zeros_like(vertices)
+        go = zeros(origin) if need_o else origin.new_empty(0, 3)
+        gd = zeros(direction) if need_d else direction.new_empty(0, 3)
+        gv = zeros(vertices)
         ctx.embree.backward(origin.contiguous().numpy(), direction.contiguous().numpy(), vertices.contiguous().numpy(),
                             ctx.faces.numpy(), ctx.index.numpy(), t.numpy(), gt.numpy(), gp.numpy(), gn.numpy(),
                             go.numpy(), gd.numpy(), gv.numpy())
