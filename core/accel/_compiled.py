@@ -307,19 +307,21 @@ def _morton_order(origin, direction):
     scale = np.empty(3)
     for j in range(3):
         scale[j] = 15.999 / (hi[j] - lo[j]) if hi[j] > lo[j] else 0.0
+    # spread[c]: the 4 bits of c at every sixth bit, so that six of them interleave
+    spread = np.zeros(16, np.int64)
+    for c in range(16):
+        for b in range(4):
+            spread[c] |= ((c >> b) & 1) << (6 * b)
     keys = np.empty(m, np.int64)
-    cell = np.empty(6, np.int64)
     for r in range(m):
         dl = np.sqrt(direction[r, 0] ** 2 + direction[r, 1] ** 2 + direction[r, 2] ** 2)
+        inv = 7.9995 / dl if dl > 0 else 0.0
+        key = 0
         for j in range(3):
             x = (origin[r, j] - lo[j]) * scale[j]
-            cell[j] = int(x) if x >= 0 and x < 16 else 0
-            y = (direction[r, j] / dl + 1.0) * 7.9995 if dl > 0 else 0.0
-            cell[3 + j] = int(y) if y >= 0 and y < 16 else 0
-        key = 0
-        for b in range(3, -1, -1):
-            for j in range(6):
-                key = (key << 1) | ((cell[j] >> b) & 1)
+            y = direction[r, j] * inv + 7.9995
+            key |= spread[int(x) if x >= 0 and x < 16 else 0] << (5 - j)
+            key |= spread[int(y) if y >= 0 and y < 16 else 0] << (2 - j)
         keys[r] = key
     order = np.arange(m)
     return _radix(keys, order)
