@@ -16,6 +16,12 @@ pytestmark = pytest.mark.skipif(not packets.available(), reason="Embree packets 
 K = packets.compiled()  # the compiled loops (core.accel._compiled)
 
 
+@pytest.fixture(autouse=True)
+def packets_for_every_query(monkeypatch):
+    """Packets for queries of any size here (by default only from FROM_RAYS rays on)."""
+    monkeypatch.setattr(packets, "FROM_RAYS", 0)
+
+
 def scattered_rays(n, dtype=torch.float64, seed=0, radius=3.0, target=0.8):
     g = torch.Generator().manual_seed(seed)
     o = torch.randn(n, 3, generator=g, dtype=torch.float64)
@@ -50,9 +56,13 @@ def assert_same_hits(a, b, rtol):
     assert torch.equal(a.normal[both], b.normal[both]) and torch.equal(a.front[both], b.front[both])
 
 
-def test_the_mesh_uses_packets():
+def test_the_mesh_uses_packets_from_from_rays_rays_on(monkeypatch):
     v, f = icosphere(2)
-    assert Mesh(v, f).embree().packets is not None
+    index = Mesh(v, f).embree()
+    assert index.packets is not None
+    monkeypatch.setattr(packets, "FROM_RAYS", 1000)
+    assert index.packets_for(999) is None and index.packets_for(1000) is index.packets
+    assert index.packets_for(10, packed=True) is index.packets
 
 
 def test_packet_query_matches_embreex_one_ray_query(monkeypatch):

@@ -101,17 +101,29 @@ class EmbreeIndex:
         else:
             self._arrays = (v.contiguous().numpy(), faces.detach().to("cpu", torch.int32).contiguous().numpy())
             self.count = self._arrays[1].shape[0]
+        # Both built on first use: embreex's scene (`scene`, its one-ray query) and the one
+        # asked 16 rays at a time (`packets`, core.accel.packets, where numba is).
         self._scene = None
-        # Embree asked 16 rays at a time (core.accel.packets) where numba is; embreex's
-        # own scene (`scene`) is then built only if something asks for it.
-        self.packets = None
-        if packets.available():
-            vv, ff = self._arrays
-            if ff is None:
-                vv, ff = vv.reshape(-1, 3), np.arange(3 * self.count, dtype=np.uint32).reshape(-1, 3)
-            self.packets = packets.PacketScene(vv, ff)
-        else:
-            self.scene
+        self._packets = None
+
+    @property
+    def packets(self):
+        """The `packets.PacketScene` of these triangles, built on first use; None where
+        numba (or Embree's library file) is not at hand."""
+        if self._packets is None:
+            self._packets = False
+            if packets.available():
+                vv, ff = self._arrays
+                if ff is None:
+                    vv, ff = vv.reshape(-1, 3), np.arange(3 * self.count, dtype=np.uint32).reshape(-1, 3)
+                self._packets = packets.PacketScene(vv, ff)
+        return self._packets or None
+
+    def packets_for(self, m, packed=False):
+        """The packet scene for a query of `m` rays, or None for embreex's one-ray query:
+        packets from `packets.FROM_RAYS` rays on (below that, loading numba, about 0.4 s
+        once per process, costs more than it saves), or whenever `packed`."""
+        return self.packets if (packed or m >= packets.FROM_RAYS) else None
 
     @property
     def scene(self):
@@ -125,13 +137,14 @@ class EmbreeIndex:
             self._scene = scene
         return self._scene
 
-    def query(self, origin, direction, jitter=True, threads=None, distances=True):
+    def query(self, origin, direction, jitter=True, threads=None, distances=True, packed=False):
         """Nearest hit per ray (float32), the rays split over threads.
 
         origin, direction `[m, 3]` tensors. With `jitter`, each ray is first moved
         sideways (see the class notes). Returns CPU tensors `(primitive [m] int64, -1 for
         a miss; t [m] float32, inf for a miss)`; with `distances=False` only the
         primitives (Embree then fills no per-ray records, which saves a few percent).
+        By Embree's packets where `packets_for(m, packed)` gives them, else by embreex.
         """
         o = origin.detach().to("cpu", torch.float32)
         d = direction.detach().to("cpu", torch.float32)
@@ -141,7 +154,7 @@ class EmbreeIndex:
         bounds = list(range(0, m, QUERY_CHUNK)) + [m]
         spans = list(zip(bounds[:-1], bounds[1:]))
 
-        if self.packets is not None:
+        if self.packets_for(m, packed) is not None:
             return self._packet_query(o, d, jitter, threads, distances, prim, t)
 
         def work(part):
@@ -244,7 +257,7 @@ def _judge(origin, direction, vertices, faces, index):
     return hit & valid, inside & ~hit
 
 
-def settle(mesh, origin, direction, index, near):
+def settle(mesh, origin, direction, index, near, packed=False):
     """The kernel's nearest triangle for rays whose Embree candidate `index` it rejects;
     `near` marks the candidates that the ray passes inside of but too near its start.
 
@@ -262,7 +275,7 @@ def settle(mesh, origin, direction, index, near):
     exact = []
     rows = near.nonzero().squeeze(1)
     if rows.numel():  # Embree's distances for these (the same jittered query again)
-        t = mesh.embree().query(origin[rows], direction[rows])[1].to(torch.float64)
+        t = mesh.embree().query(origin[rows], direction[rows], packed=packed)[1].to(torch.float64)
         scale = origin[rows].abs().amax(-1).to("cpu", torch.float64)
     ulps = RETRY_ULPS
     for attempt in range(RETRIES):
@@ -270,7 +283,7 @@ def settle(mesh, origin, direction, index, near):
             break
         step = t + ulps * torch.finfo(torch.float32).eps * (scale + t.abs())
         moved = origin[rows] + step.to(device, origin.dtype).unsqueeze(-1) * direction[rows]
-        candidate, t_new = mesh.embree().query(moved, direction[rows])
+        candidate, t_new = mesh.embree().query(moved, direction[rows], packed=packed)
         candidate = candidate.to(device)
         hit, near = _judge(origin[rows], direction[rows], vertices, faces, candidate)
         result[rows[hit]] = candidate[hit]
@@ -284,16 +297,16 @@ def settle(mesh, origin, direction, index, near):
         ulps *= 16.0
     lateral, lateral_index = torch.cat(lateral), torch.cat(lateral_index)
     if lateral.numel():
-        found = _ring_search(mesh, origin[lateral], direction[lateral], vertices, lateral_index)
+        found = _ring_search(mesh, origin[lateral], direction[lateral], vertices, lateral_index, packed)
         result[lateral] = found
         exact.append(lateral[found < 0])
     exact = torch.cat(exact) if exact else lateral[:0]
     if exact.numel():
-        result[exact] = _exact_search(mesh, origin[exact], direction[exact])
+        result[exact] = _exact_search(mesh, origin[exact], direction[exact], packed)
     return result
 
 
-def _ring_search(mesh, origin, direction, vertices, index):
+def _ring_search(mesh, origin, direction, vertices, index, packed=False):
     """The kernel's nearest hit among the triangles sharing a vertex (by position) with
     each ray's candidate `index`; -1 where none is hit."""
     offsets, faces_of = mesh.rings()
@@ -305,7 +318,7 @@ def _ring_search(mesh, origin, direction, vertices, index):
     slot = start[..., None] + torch.arange(width, device=index.device)  # [k, 3, width]
     valid = torch.arange(width, device=index.device) < count[..., None]
     ring = torch.where(valid, faces_of[slot.clamp(max=faces_of.numel() - 1)], torch.full_like(slot, -1)).reshape(index.shape[0], -1)
-    if packets.available() and origin.device.type == "cpu":  # the same search, compiled
+    if packed:  # the same search, compiled
         return packets.nearest_of(origin, direction, vertices, mesh.faces, ring)
     chosen = vertices[mesh.faces[ring.clamp(min=0)]]
     t, _, hit = kernels.triangle_intersect(origin[:, None], direction[:, None], chosen[:, :, 0], chosen[:, :, 1], chosen[:, :, 2])
@@ -317,12 +330,12 @@ def _ring_search(mesh, origin, direction, vertices, index):
     return torch.where(torch.isfinite(best_t), best_i, torch.full_like(best_i, -1))
 
 
-def _exact_search(mesh, origin, direction):
+def _exact_search(mesh, origin, direction, packed=False):
     """The kernel's nearest triangle: for a few rays by testing every triangle whose
     bounding sphere the ray's line passes through, else with the BVH."""
     if origin.shape[0] * len(mesh) <= (1 << 24) or len(mesh) <= 64:
         centre, radius = mesh.bounding_spheres(origin.dtype)
-        if packets.available() and origin.device.type == "cpu":  # the same search, compiled
+        if packed:  # the same search, compiled
             return packets.nearest_all(origin, direction, mesh.vertices.detach().to(origin.dtype), mesh.faces, centre, radius)
         return sphere_filtered_search(origin, direction, mesh.triangles.detach().to(origin.dtype), centre, radius)
     return mesh.bvh(origin.dtype).search(origin, direction)

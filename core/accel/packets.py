@@ -39,6 +39,11 @@ COHERENT_WIDTH = 0.02
 TOGETHER = None
 
 WIDTH = 16  # rays per packet (rtcIntersect16)
+# A mesh query of fewer rays goes to embreex's one-ray query and the torch second phase
+# (`EmbreeIndex.packets_for`): numba's import and the loading of the compiled loops take
+# about 0.4 s once per process, more than packets save on small queries (README, "First
+# call vs warm call"). 0: always packets.
+FROM_RAYS = 1 << 17
 # Rays are sorted (`PacketScene.plan`) only when there are at least SORT_BELOW of them and
 # the mesh has at least SORT_FACES faces: below that Embree's hierarchy stays in cache
 # anyway and the sort costs more than it saves (benchmarks/bench_packets.py).

@@ -250,7 +250,7 @@ class Mesh(Surface):
         vertices = self.vertices.to(dtype)
         backend = _backend(self.backend if backend is None else backend, self.device)
         origin, direction = rays.origin.detach(), rays.direction.detach()
-        if backend == "embree" and self.embree().packets is not None:
+        if backend == "embree" and self.embree().packets_for(len(rays)) is not None:
             return self._fused(rays, self.embree(), vertices, out)
         with torch.no_grad():
             if backend == "exhaustive":
@@ -293,7 +293,8 @@ class Mesh(Surface):
         if rows.numel():
             near = status[rows] == 1
             with torch.no_grad():
-                settled = settle(self, origin.detach()[rows], direction.detach()[rows], hit.index[rows], near)
+                settled = settle(self, origin.detach()[rows], direction.detach()[rows], hit.index[rows], near,
+                                 packed=True)
             again = second_phase(rays.select(rows), self, vertices, settled)
             for n in ("mask", "front", "index"):  # no gradients: mended in place
                 getattr(hit, n).index_put_((rows,), getattr(again, n))
