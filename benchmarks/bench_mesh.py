@@ -48,6 +48,7 @@ def raw_embree(triangles=None, vertices=None, faces=None):
     """A bare robust Embree scene (what EmbreeIndex builds) and its build time."""
     start = time.perf_counter()
     index = EmbreeIndex(vertices, faces) if triangles is None else EmbreeIndex(triangles)
+    index.scene  # embreex's scene is built on first use
     return index, time.perf_counter() - start
 
 
