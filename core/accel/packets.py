@@ -1,22 +1,23 @@
-"""Embree's packet queries from a compiled loop, with the second phase's check fused in.
+"""Embree's packet queries from a compiled loop, with the second phase fused in.
 
 The `embreex` package ships Intel Embree 4 but binds only its one-ray query, called ray
 by ray from Cython, after which the candidates are checked in torch. Here the same
 library is called directly: its scene is built through `ctypes` and queried with
-`rtcIntersect16` (16 rays per call) from a loop compiled by numba, which also moves each
-ray sideways (`embree.JITTER`) before the query and, after it, computes the hit on the
-chosen face in the caller's precision and whether it is clearly inside and in front (the
-second phase's check), in the same pass over the rays.
+`rtcIntersect16` (16 rays per call) from loops compiled by numba (`core.accel._compiled`,
+imported on first use). The same loop moves each ray sideways (`embree.JITTER`) before
+the query and, after it, computes the hit on the chosen face in the caller's precision,
+takes it where it is clearly inside and in front, and judges the others with the
+watertight kernel compiled (the same answer as `kernels.triangle_intersect`, bit for bit).
 
 Embree traces a packet either ray by ray ("incoherent", right for rays going everywhere)
 or together down its hierarchy ("coherent", 3 to 4 times faster for camera rays or a
-beam, twice as slow for scattered rays). Each packet picks, from its own rays: coherent
-when its directions lie within `COHERENT_ANGLE` of the first one's and its start points
-within `COHERENT_SPREAD` of the mesh's size (benchmarks/bench_mitsuba.py, `--sweep`).
+beam, up to twice as slow for scattered rays). Which packets go together, and when rays
+are sorted first, is decided per query (`PacketScene.plan`; the thresholds below were
+measured with benchmarks/bench_packets.py).
 
 Everything here is optional: without numba (or where Embree's library file cannot be
-found next to embreex) `available()` is False and `core.accel.embree` queries through
-embreex as before.
+found next to embreex) `available()` is False, and `core.accel.embree` queries through
+embreex with the torch second phase, as it also does for queries under `FROM_RAYS` rays.
 """
 import ctypes
 import glob
