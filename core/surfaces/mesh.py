@@ -13,8 +13,7 @@ The search is split in two phases (DESIGN.md):
    positions at a cost of O(rays). For queries of `core.accel.packets.FROM_RAYS` rays or
    more, where numba is, both phases run in one compiled pass over Embree's 16-ray
    packets instead (`Mesh._fused`, `_FusedHit`: the same faces and, to rounding, the same
-   numbers, with a compiled
-   closed-form backward pass).
+   numbers, with a compiled closed-form backward pass).
 
 The answer is the one of the watertight kernel `core.kernels.triangle_intersect` (edges
 and vertices count, back faces count, a hit must lie a few units in the last place in
