@@ -291,16 +291,17 @@ def test_two_threads_give_the_same_gradients_as_one():
 def test_the_compiled_kernel_is_the_torch_kernel_bit_for_bit(dtype):
     """`_compiled._woop` against `kernels.triangle_intersect` on 200,000 rays: aimed at
     edge points, vertices and inside points, some starting on the triangle, some in random
-    directions; the same hits and the same 'passes inside' answers on every ray."""
+    directions; the same hits, the same 'passes inside' answers and the same distances
+    (bit for bit) on every ray."""
     import numba
 
     from core import kernels
 
     @numba.njit
-    def judge(o, d, vertices, ulps, hit, near):
+    def judge(o, d, vertices, ulps, hit, near, t):
         for i in range(o.shape[0]):
-            hit[i], near[i] = K._woop(o[i, 0], o[i, 1], o[i, 2], d[i, 0], d[i, 1], d[i, 2], vertices,
-                                            3 * i, 3 * i + 1, 3 * i + 2, ulps)
+            hit[i], near[i], t[i] = K._woop_t(o[i, 0], o[i, 1], o[i, 2], d[i, 0], d[i, 1], d[i, 2], vertices,
+                                              3 * i, 3 * i + 1, 3 * i + 2, ulps)
 
     g = torch.Generator().manual_seed(15)
     n = 200_000
@@ -315,13 +316,15 @@ def test_the_compiled_kernel_is_the_torch_kernel_bit_for_bit(dtype):
     d = target - o
     d[::5] = torch.randn(n // 5, 3, generator=g, dtype=torch.float64)
     tri, o, d = tri.to(dtype), o.to(dtype), d.to(dtype)
-    _, bary, hit = kernels.triangle_intersect(o, d, tri[:, 0], tri[:, 1], tri[:, 2])
-    ours, near = np.empty(n, bool), np.empty(n, bool)
+    t, bary, hit = kernels.triangle_intersect(o, d, tri[:, 0], tri[:, 1], tri[:, 2])
     vertices = tri.reshape(-1, 3).numpy()
-    judge(o.numpy(), d.numpy(), vertices, vertices.dtype.type(kernels.SELF_HIT_ULPS * torch.finfo(dtype).eps), ours, near)
+    ours, near, ours_t = np.empty(n, bool), np.empty(n, bool), np.empty(n, vertices.dtype)
+    judge(o.numpy(), d.numpy(), vertices, vertices.dtype.type(kernels.SELF_HIT_ULPS * torch.finfo(dtype).eps), ours,
+          near, ours_t)
     assert 0.2 < hit.double().mean() < 0.8
     assert np.array_equal(ours, hit.numpy())
     assert np.array_equal(near, (bary >= 0).all(-1).numpy())
+    assert np.array_equal(ours_t, t.numpy())  # inf where no hit, the same bits where one
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
