@@ -53,6 +53,17 @@ def cpus():
     return max(1, min(usable, torch.get_num_threads()))
 
 
+def _shares(m, threads, most, work):
+    """`work(lo, hi)` over rows 0..m in one contiguous share per thread: `threads`
+    threads, at most `most` (and at least one), on the query pool."""
+    threads = max(1, min(threads, most))
+    bounds = [m * k // threads for k in range(threads + 1)]
+    if threads == 1:
+        work(0, m)
+    else:
+        list(_pool().map(lambda k: work(bounds[k], bounds[k + 1]), range(threads)))
+
+
 def _pool():
     global _POOL
     if _POOL is None:
@@ -151,11 +162,10 @@ class EmbreeIndex:
         m = o.shape[0]
         prim = torch.empty(m, dtype=torch.long)
         t = torch.empty(m, dtype=torch.float32) if distances else None
-        bounds = list(range(0, m, QUERY_CHUNK)) + [m]
-        spans = list(zip(bounds[:-1], bounds[1:]))
-
         if self.packets_for(m, packed) is not None:
             return self._packet_query(o, d, jitter, threads, distances, prim, t)
+        bounds = list(range(0, m, QUERY_CHUNK)) + [m]
+        spans = list(zip(bounds[:-1], bounds[1:]))
 
         def work(part):
             for lo, hi in part:
@@ -189,22 +199,15 @@ class EmbreeIndex:
         """`work(origin, direction, order, limits, rows)` over the rays in one share per
         thread: in the packets' order where they sort the rays (each share a run of that
         order, on all the arrays), else a contiguous slice `rows` of the arrays."""
-        m = o.shape[0]
         order, limits = self.packets.plan(o, d)
-        threads = max(1, min(threads or cpus(), -(-m // QUERY_CHUNK)))
-        bounds = [m * k // threads for k in range(threads + 1)]
         none = np.empty(0, np.int64)
 
-        def share(k):
-            lo, hi = bounds[k], bounds[k + 1]
+        def share(lo, hi):
             if order is None:
                 work(o[lo:hi], d[lo:hi], none, limits, slice(lo, hi))
             else:
                 work(o, d, order[lo:hi], limits, slice(None))
-        if threads == 1:
-            share(0)
-        else:
-            list(_pool().map(share, range(threads)))
+        _shares(o.shape[0], threads or cpus(), -(-o.shape[0] // QUERY_CHUNK), share)
 
     def intersect(self, origin, direction, faces, vertices, corners, margin, out):
         """Embree's face per ray, the second phase and the kernel where it is needed, in
@@ -221,19 +224,16 @@ class EmbreeIndex:
         """`packets.backward` (the gradients of `intersect`'s record, numpy arrays) with the
         rays split over `cpus()` threads, each adding into its own copy of `gv`."""
         m = origin.shape[0]
-        threads = max(1, min(cpus(), m // QUERY_CHUNK))
-        bounds = [m * k // threads for k in range(threads + 1)]
-        sums = [gv] + [np.zeros_like(gv) for _ in range(threads - 1)]
+        sums = {}
 
-        def share(k):
-            rows = slice(bounds[k], bounds[k + 1])
+        def share(lo, hi):
+            rows = slice(lo, hi)
+            into = sums.setdefault(lo, gv if lo == 0 else np.zeros_like(gv))
             packets.backward(origin[rows], direction[rows], vertices, faces, index[rows], t[rows], gt[rows], gp[rows],
-                             gn[rows], go[rows] if go.shape[0] else go, gd[rows] if gd.shape[0] else gd, sums[k])
-        if threads == 1:
-            share(0)
-        else:
-            list(_pool().map(share, range(threads)))
-            for extra in sums[1:]:
+                             gn[rows], go[rows] if go.shape[0] else go, gd[rows] if gd.shape[0] else gd, into)
+        _shares(m, cpus(), m // QUERY_CHUNK, share)
+        for lo, extra in sums.items():
+            if lo:
                 gv += extra
 
     def _jitter(self, o, d):

@@ -26,6 +26,8 @@ import os
 import numpy as np
 import torch
 
+from .. import kernels
+
 _k = None  # the compiled loops (core.accel._compiled), once loaded
 
 # A packet is traced together ("coherent") when its unit directions lie within
@@ -95,7 +97,7 @@ def _load():
         return False
     p, i, u, z = ctypes.c_void_p, ctypes.c_int, ctypes.c_uint, ctypes.c_size_t
     for name, res, args in (("rtcNewDevice", p, [ctypes.c_char_p]), ("rtcNewScene", p, [p]),
-                            ("rtcSetSceneFlags", None, [p, i]), ("rtcSetSceneBuildQuality", None, [p, i]),
+                            ("rtcSetSceneFlags", None, [p, i]),
                             ("rtcNewGeometry", p, [p, i]), ("rtcSetNewGeometryBuffer", p, [p, i, u, i, z, z]),
                             ("rtcCommitGeometry", None, [p]), ("rtcAttachGeometry", u, [p, p]),
                             ("rtcReleaseGeometry", None, [p]), ("rtcCommitScene", None, [p]),
@@ -215,7 +217,6 @@ def nearest_all(origin, direction, vertices, corners, centre, radius):
 
 def _ulps(vertices):
     """The kernel's self-hit bound factor, SELF_HIT_ULPS * eps, in the vertices' dtype."""
-    from .. import kernels
     return np.dtype(str(vertices.dtype).replace("torch.", "")).type(kernels.SELF_HIT_ULPS * torch.finfo(vertices.dtype).eps)
 
 

@@ -265,19 +265,25 @@ class Mesh(Surface):
         if backend in ("torch", "exhaustive"):
             return second_phase(rays, self, vertices, index, out=out)
         hit, rows, near = second_phase(rays, self, vertices, index, checked=False, out=out)
-        if rows.numel():
-            with torch.no_grad():
-                settled = settle(self, origin[rows], direction[rows], index[rows], near)
-            again = second_phase(rays.select(rows), self, vertices, settled)
-            names = ("t", "point", "normal", "mask", "front", "index")
-            if any(getattr(hit, n).requires_grad or getattr(again, n).requires_grad for n in names):
-                hit = Hit(*(getattr(hit, n).index_put((rows,), getattr(again, n)) for n in names))
-            else:  # nothing to differentiate: mend the few disputed rows in place
-                for n in names:
-                    getattr(hit, n).index_put_((rows,), getattr(again, n))
+        return self._settle(hit, rays, vertices, rows, near) if rows.numel() else hit
+
+    def _settle(self, hit, rays, vertices, rows, near, packed=False):
+        """`hit` with its `rows` (whose Embree face the kernel rejects; `near`: the ray
+        passes inside it too near its start) replaced by `embree.settle`'s faces, their
+        hits recomputed by the second phase; `packed`: settle with the compiled searches."""
+        with torch.no_grad():
+            settled = settle(self, rays.origin.detach()[rows], rays.direction.detach()[rows], hit.index[rows], near,
+                             packed)
+        again = second_phase(rays.select(rows), self, vertices, settled)
+        for n in ("mask", "front", "index"):  # no gradients: mended in place
+            getattr(hit, n).index_put_((rows,), getattr(again, n))
+        values = ("t", "point", "normal")
+        if any(getattr(h, n).requires_grad for h in (hit, again) for n in values):
+            return Hit(*(getattr(hit, n).index_put((rows,), getattr(again, n)) for n in values),
+                       hit.mask, hit.front, hit.index)
+        for n in values:  # nothing to differentiate: mend the few disputed rows in place
+            getattr(hit, n).index_put_((rows,), getattr(again, n))
         return hit
-
-
 
     def _fused(self, rays, index, vertices, out):
         """`_intersect` by Embree's packets with the second phase and the kernel in the
@@ -286,28 +292,13 @@ class Mesh(Surface):
         origin, direction = rays.origin, rays.direction
         if torch.is_grad_enabled() and (origin.requires_grad or direction.requires_grad or vertices.requires_grad):
             *fields, status = _FusedHit.apply(origin, direction, vertices, self, index)
-            hit, graded = Hit(*fields), True
+            hit = Hit(*fields)
         else:
             hit, status = _fused_forward(self, index, origin.detach(), direction.detach(), vertices.detach(), out)
-            graded = False
         # (numpy, on one thread: a torch op this long would wake its OpenMP workers, whose
         # spinning then takes the cores from the next query's threads)
         rows = torch.from_numpy(np.flatnonzero(status.numpy()))
-        if rows.numel():
-            near = status[rows] == 1
-            with torch.no_grad():
-                settled = settle(self, origin.detach()[rows], direction.detach()[rows], hit.index[rows], near,
-                                 packed=True)
-            again = second_phase(rays.select(rows), self, vertices, settled)
-            for n in ("mask", "front", "index"):  # no gradients: mended in place
-                getattr(hit, n).index_put_((rows,), getattr(again, n))
-            if graded:
-                hit = Hit(*(getattr(hit, n).index_put((rows,), getattr(again, n)) for n in ("t", "point", "normal")),
-                          hit.mask, hit.front, hit.index)
-            else:
-                for n in ("t", "point", "normal"):
-                    getattr(hit, n).index_put_((rows,), getattr(again, n))
-        return hit
+        return self._settle(hit, rays, vertices, rows, status[rows] == 1, packed=True) if rows.numel() else hit
 
 
 def _fused_forward(mesh, index, origin, direction, vertices, out=None):
