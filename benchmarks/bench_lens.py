@@ -15,6 +15,8 @@ Timed, for the project (`core.tracer.trace`, prepared `Rays`, traced `--chunk` r
   - float64 forward with all the rays in one chunk (what chunking gains: a chunk's
     columns stay in the cores' caches);
   - float64 forward on one thread (numpy's element-wise kernels, optiland's, use one core);
+  - float64 forward with the compiled loops off (`core.compiled.ENABLED = False`): the
+    torch path that gradients take, what the loops gain in the same run;
   - float64 and float32, forward + backward: the lens built with its first radius a 0-d
     tensor that requires grad, the loss the detector image's second moment,
     sum over pixels of power x (x^2 + y^2) at the pixel centre (the power-weighted sum of
@@ -51,6 +53,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from core import compiled  # noqa: E402
 from core.detector import Detector  # noqa: E402
 from core.elements import Lens, paraxial  # noqa: E402
 from core.ray import Rays  # noqa: E402
@@ -281,6 +284,13 @@ def main():
             finally:
                 torch.set_num_threads(threads)
 
+        def forward_torch_only():
+            compiled.ENABLED = False
+            try:
+                forward(torch.float64)()
+            finally:
+                compiled.ENABLED = True
+
         def forward_backward(dtype):
             def run():
                 radius = torch.tensor(RADII[0], dtype=torch.float64, requires_grad=True)
@@ -296,6 +306,7 @@ def main():
             "project float32 forward": forward(torch.float32),
             "project float64 forward, 1 thread": forward_one_thread,
             "project float64 forward, all rays in one chunk": forward(torch.float64, max(args.rays, 1)),
+            "project float64 forward, torch only (core.compiled off)": forward_torch_only,
             "project float64 forward + backward": forward_backward(torch.float64),
             "project float32 forward + backward": forward_backward(torch.float32),
         }

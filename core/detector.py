@@ -3,7 +3,7 @@ import math
 
 import torch
 
-from . import _checks, kernels
+from . import _checks, compiled, kernels
 from .geometry import orthonormal_frame, rectangle_corners
 from .ray import Hit, Rays
 from .surfaces.base import Surface, Tessellation
@@ -57,6 +57,12 @@ class Detector(Surface):
 
     def intersect(self, rays: Rays, leaving=None) -> Hit:
         """Hits on the rectangle (either side), found in its own frame (right, up, normal)."""
+        if compiled.wanted(len(rays), rays.origin, rays.direction, self.center, self.normal, self.size):
+            t, point, mask, front, residual = compiled.plane_hits(self, rays.origin, rays.direction)
+            index = torch.zeros_like(mask, dtype=torch.long) if kernels.allof(mask) else torch.where(mask, 0, -1)
+            hit = Hit(t, point, self.normal.expand_as(point), mask, front, index)
+            hit.residual = residual
+            return hit
         frame = torch.stack((self.right, self.up, self.normal), 1)
         rel = rays.origin - self.center
         o, d = rel @ frame, rays.direction @ frame
@@ -101,6 +107,8 @@ class Detector(Surface):
         `[m]` (integers below `groups`) each point goes into the image of its group: the
         result is then `[groups, H, W]`.
         """
+        if compiled.wanted(points.shape[0], points, power, self.center, self.normal, self.size):
+            return compiled.splat(self, points, power, group, groups)
         width, height = self.resolution
         column, row = self.pixel_coordinates(points)
         column = column.clamp(0, width - 1)

@@ -20,9 +20,10 @@ import math
 
 import torch
 
-from . import _checks, kernels, materials
+from . import _checks, compiled, kernels, materials
 from .interactions import INTERACTIONS, Absorb, Focus, fresnel_choice, refract_rows
 from .surfaces import Circular, Openings, Plane, Rectangular
+from .ray import Hit
 from .surfaces.base import make_hit
 from .surfaces.cylinder import Cylinder
 from .surfaces.sag import Sag
@@ -405,7 +406,15 @@ class Lens(Element):
         z_lo, z_hi = self._z_range()
         leaves = leaving is not None and kernels.anyof(leaving >= 0)
         first = self.lens_surfaces[0]
-        if not leaves and not first.aspheric_terms:
+        fast = not leaves and self._compiled(len(rays), rays.origin, rays.direction)
+        if fast:
+            got = compiled.front(self, z_lo, rays.origin, rays.direction)
+            if got is not None:
+                t, mask, front, index, point, normal, residual = got
+                hit = Hit(t, point, normal, mask, front, index)
+                hit.residual = residual
+                return hit
+        if not leaves and not fast and not first.aspheric_terms:
             oc, dc = self._local_columns(rays.origin, rays.direction)
             if kernels.allof(oc[2] < z_lo):
                 lean = self._front_hits(oc, dc, z_lo)
@@ -449,6 +458,15 @@ class Lens(Element):
         p = torch.addcmul(o, t.unsqueeze(-1), d)
         normal = self._local_normal(p, best_j)
         return make_hit(rays, t, mask, self.lens_surfaces[0].to_world(normal), best_j)
+
+    def _compiled(self, m, *tensors):
+        """Whether `m` rays (with these tensors of theirs) take the compiled path
+        (`core.compiled`): no aspheric surface, and `compiled.wanted` (enough rays,
+        float64 on the CPU, nothing requiring grad)."""
+        if any(s.aspheric_terms for s in self.lens_surfaces):
+            return False
+        return compiled.wanted(m, *tensors, self.position, self.axis, *self.thickness,
+                                 *(v for s in self.lens_surfaces for v in (s.radius_of_curvature, s.conic, s.position)))
 
     def _front_hits(self, o, d, z_lo):
         """Hits on the first surface (a conic) of rays that all start before the solid
@@ -539,7 +557,7 @@ class Lens(Element):
             # refraction too is done on columns, with the others (from the columns of the
             # hits, where the record keeps them).
             self._onward(bounce, rows, hit.point, kernels.pick_rows(bounce.direction, rows), refract_first=True,
-                         local=hit.local)
+                         local=hit.local, normal=hit.normal)
             return
         media = torch.tensor(self.media, device=j.device)
         into = torch.where(forward, media[j + 1], media[j])
@@ -573,11 +591,12 @@ class Lens(Element):
         bounce.set(rows, direction=direction, medium=torch.where(reflected, bounce.medium, into), leaving=j)
         tracer.active = active
 
-    def _onward(self, bounce, rows, point, direction, refract_first=False, local=None):
+    def _onward(self, bounce, rows, point, direction, refract_first=False, local=None, normal=None):
         """Sequential tracing from surface 0 (rays just refracted forward into gap 1, their
         new state not yet written; with `refract_first`, rays on surface 0 still to refract
         into it, and `local`, where given, their columns in the lens frame with the normal's
-        there, `Hit.local` of `intersect`).
+        there, `Hit.local` of `intersect`, or `normal`, the world normals there, from the
+        record: the compiled path, `_onward_compiled`, takes these).
 
         At each step the ray, on surface j inside the aperture, is checked not to meet
         surface j again, then meets surface j + 1: inside the aperture, the segment stays
@@ -591,6 +610,11 @@ class Lens(Element):
         N = len(self.lens_surfaces)
         first = self.lens_surfaces[0]
         tracer = bounce.tracer
+        if (refract_first and not tracer.fresnel and tracer.n_table.dtype == torch.float64
+                and not (torch.is_grad_enabled() and tracer.n_table.requires_grad)
+                and self._compiled(rows.numel(), point, direction)):
+            self._onward_compiled(bounce, rows, point, direction, normal)
+            return
         vt = self.vertex_t
         normal0 = None
         if local is not None:
@@ -729,6 +753,50 @@ class Lens(Element):
             L, M, Nz = L2, M2, N2
             if rows.numel() == 0:
                 return
+
+    def _onward_compiled(self, bounce, rows, point, direction, normal=None):
+        """`_onward(refract_first=True)` by the compiled loop (`core.compiled.onward`) from
+        the world hit points, directions and normals (found from the points where not
+        given): the same steps per ray, then each ray's state written once, its travel
+        through each gap (where the trace tracks it), the reflections counted."""
+        tracer = bounce.tracer
+        first = self.lens_surfaces[0]
+        N = len(self.lens_surfaces)
+        if normal is None:
+            (x, y, z), _ = self._local_columns(point, None)
+            normal = first.to_world(torch.stack(first.normal_columns(x, y, z), -1))
+        per_ray = tracer.per_ray_index()
+        if per_ray:
+            wl = tracer.wavelength_rows(rows)
+            index = torch.stack([tracer.n_table[medium].index_select(0, wl) for medium in self.media])
+        else:
+            index = torch.stack([tracer.n_scalar(medium) for medium in self.media]).reshape(-1, 1)
+        R = self.diameter / 2
+        again_from = []
+        for s in self.lens_surfaces:
+            c, k = float(s.curvature), float(s.conic)
+            # (a sphere: `_chords_leave_cap` per ray; a conic: always checked)
+            again_from.append(R * c + 1e-6 if c > 0 and k == 0 else math.inf)
+        keep = tracer.keeps_paths
+        out = compiled.onward(self, point, direction, normal, index, per_ray, again_from, self.vertex_z, keep)
+        tracer.count("tir", out["tir"])
+        if tracer.tracks_travel() or keep:
+            start = point
+            for j in range(N - 1):
+                t = out["travel"][j]
+                moved = (~torch.isnan(t)).nonzero().squeeze(1)
+                if tracer.tracks_travel():
+                    n = index[j + 1].index_select(0, moved) if per_ray else index[j + 1, 0]
+                    tracer.travel(bounce, rows.index_select(0, moved), t.index_select(0, moved), n, self.media[j + 1])
+                if keep:  # the segments from surface j to j + 1, in order
+                    end = out["hits"][j]
+                    tracer.draw(rows.index_select(0, moved), start.index_select(0, moved), end.index_select(0, moved))
+                    start = end
+        media = torch.tensor(self.media)
+        bounce.set(rows, origin=out["origin"], direction=out["direction"], medium=media.index_select(0, out["gap"]),
+                   leaving=out["leave"])
+        bounce.skip(rows, out["clear"])
+        tracer.note_residual(out["residual"])
 
     def _chords_leave_cap(self, cos_t, c):
         """True when no ray just refracted into a spherical surface of curvature c > 0 (the

@@ -91,6 +91,10 @@ class Hit:
     None (a lens: the columns of its local frame at the hits). Not a field: `select`,
     `nearest` and the tracer's gathering make new records, without it, so an element
     finds it only on its own record of the same rays.
+
+    `residual`: the largest residual of the record's hits (a 0-d tensor), where the
+    element computed it with them, else None (the tracer computes it from the points).
+    Not a field either, for the same reason.
     """
 
     t: torch.Tensor
@@ -100,6 +104,7 @@ class Hit:
     front: torch.Tensor
     index: torch.Tensor
     local = None
+    residual = None
 
     def __len__(self):
         return self.t.shape[0]

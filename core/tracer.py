@@ -18,7 +18,7 @@ import dataclasses
 import math
 import warnings
 
-from . import kernels, materials
+from . import compiled, kernels, materials
 from .interactions import Interaction
 from .ray import Hit, Rays
 
@@ -592,7 +592,8 @@ class Tracer:
                 step.element = k
                 step.element_surface = element.surface
                 element_hit = hit if every else hit.select(rows)
-                self.note_residual(element.residual(element_hit.point, element_hit.index))
+                self.note_residual(element.residual(element_hit.point, element_hit.index) if element_hit.residual is None
+                                   else element_hit.residual)
                 element.interact(step, rows, element_hit)
             alive = step.alive
             if kernels.allof(alive):  # nothing stopped: the arrays as they are
@@ -952,35 +953,36 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
     pool = _Threads(threads if device.type == "cpu" else None, min(chunk, hi - lo), dtype,  # (CPU threads: CPU traces)
                     trials=True)
     try:
-        for k in range(chunks):
-            first = lo + k * chunk
-            stop = min(first + chunk, hi)
-            pool.before(k)
-            rays_k = part(first, stop)
-            emitted = emitted + rays_k.power.sum()
-            if tracer.masked:
-                tracer.begin(rays_k, first)
-                with kernels.no_host_reads():
-                    bounces = torch.maximum(torch.as_tensor(bounces, device=device), tracer.run_masked(rays_k, scene.max_bounces))
-            else:
-                # On one thread without gradients, the chunk in pieces whose columns stay in the
-                # core's cache (`PIECE_BYTES`); on several, each thread has its share of every
-                # column. Not under the Fresnel roulette, whose draws follow the chunk: a trace
-                # of a seed gives the same rays whatever the thread count.
-                drawn = tracer.fresnel and tracer.fresnel_mode == "roulette"
-                at = 0
-                while at < len(rays_k):  # (the thread count may change after a piece: `_Threads.done`)
-                    piece = len(rays_k) - at
-                    if pool.chosen == 1 and not torch.is_grad_enabled() and not drawn:
-                        piece = min(piece, PIECE_BYTES // torch.finfo(dtype).bits * 8)
-                    rays_p = rays_k if piece == len(rays_k) else _rows(rays_k, at, at + piece)
-                    pool.start()
-                    tracer.begin(rays_p, first + at)
-                    bounces = max(bounces, tracer.run(rays_p, scene.max_bounces))
-                    pool.done(k, piece)
-                    at += piece
-            if progress is not None:
-                progress(stop - lo, hi - lo)
+        with compiled.tracing(m0):  # (every chunk and shard of a large trace takes the same path: `compiled.wanted`)
+            for k in range(chunks):
+                first = lo + k * chunk
+                stop = min(first + chunk, hi)
+                pool.before(k)
+                rays_k = part(first, stop)
+                emitted = emitted + rays_k.power.sum()
+                if tracer.masked:
+                    tracer.begin(rays_k, first)
+                    with kernels.no_host_reads():
+                        bounces = torch.maximum(torch.as_tensor(bounces, device=device), tracer.run_masked(rays_k, scene.max_bounces))
+                else:
+                    # On one thread without gradients, the chunk in pieces whose columns stay in the
+                    # core's cache (`PIECE_BYTES`); on several, each thread has its share of every
+                    # column. Not under the Fresnel roulette, whose draws follow the chunk: a trace
+                    # of a seed gives the same rays whatever the thread count.
+                    drawn = tracer.fresnel and tracer.fresnel_mode == "roulette"
+                    at = 0
+                    while at < len(rays_k):  # (the thread count may change after a piece: `_Threads.done`)
+                        piece = len(rays_k) - at
+                        if pool.chosen == 1 and not torch.is_grad_enabled() and not drawn:
+                            piece = min(piece, PIECE_BYTES // torch.finfo(dtype).bits * 8)
+                        rays_p = rays_k if piece == len(rays_k) else _rows(rays_k, at, at + piece)
+                        pool.start()
+                        tracer.begin(rays_p, first + at)
+                        bounces = max(bounces, tracer.run(rays_p, scene.max_bounces))
+                        pool.done(k, piece)
+                        at += piece
+                if progress is not None:
+                    progress(stop - lo, hi - lo)
     finally:
         pool.close()
     paths = None
