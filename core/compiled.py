@@ -29,7 +29,12 @@ from . import kernels
 # compiled where it can be). The same bound as Embree's packets (`core.accel.packets`).
 FROM_RAYS = 1 << 17
 ENABLED = True  # False: everything in torch
-THREADS = None  # threads of the loops (None: `core.accel.embree.cpus()`, torch's count)
+# Threads of the loops (None: `core.accel.embree.cpus()`, torch's count). One by default:
+# inside a trace, torch's OpenMP threads spin for a while after each of the operations
+# between the loops, on the cores a second loop thread would need, and the loops on one
+# thread beside torch's two gave the fastest traces here (benchmarks/bench_lens.py,
+# README "Lenses": a median of 0.245 s against 0.308 s on 1,000,000 rays).
+THREADS = 1
 PIECE = 8192  # rows a thread takes at a time (`_split`)
 
 _k = None  # the compiled loops, once loaded (False: they cannot be)
@@ -90,11 +95,10 @@ def _frame(surface):
 
 
 def _split(m, work):
-    """`work(lo, hi)` over rows 0..m in pieces of PIECE rows, taken in turn by `THREADS`
-    threads (default torch's count within the CPUs this process may use, at most one per
-    piece), the calling thread among them: a thread slowed by other work on its core
-    just takes fewer pieces (torch's idle OpenMP threads spin for a while after each
-    operation, on the cores these threads need)."""
+    """`work(lo, hi)` over rows 0..m: on the calling thread, or with `THREADS` above one
+    (None: torch's count within the CPUs this process may use) in pieces of PIECE rows
+    taken in turn by that many threads, the calling thread among them, so that a thread
+    slowed by other work on its core takes fewer pieces."""
     from .accel.embree import _pool, cpus
     pieces = -(-m // PIECE)
     threads = max(1, min(THREADS or cpus(), pieces))
