@@ -973,7 +973,7 @@ def trace(scene, rays=None, keep_paths=0, dtype=None, device="cpu", escape_lengt
                     at = 0
                     while at < len(rays_k):  # (the thread count may change after a piece: `_Threads.done`)
                         piece = len(rays_k) - at
-                        if pool.chosen == 1 and not torch.is_grad_enabled() and not drawn:
+                        if (pool.chosen == 1 or pool.trial) and not torch.is_grad_enabled() and not drawn:
                             piece = min(piece, PIECE_BYTES // torch.finfo(dtype).bits * 8)
                         rays_p = rays_k if piece == len(rays_k) else _rows(rays_k, at, at + piece)
                         pool.start()
@@ -1135,12 +1135,13 @@ class _Threads:
     wait on each other). A few milliseconds each time. Only where a chunk's operations are
     long enough to be split among threads (`PARALLEL` rays or more) and n > 1.
 
-    With `trials` (a trace's chunks: `start` before and `done` after each piece of one):
-    that first guess is then checked on the trace itself, the probe's few operations being
-    too short to see another process's share of a core. After each guess, the next chunk
-    runs on torch's threads and the first piece of the one after (`PIECE_BYTES`) on one
-    thread, each timed per ray, and the trace goes on with the faster of the two until the
-    next guess."""
+    With `trials` (a trace's chunks: `start` before and `done` after each piece of one),
+    the trace itself is timed instead, the probe's few operations being too short to see
+    another process's share of a core: that chunk is traced in pieces (`PIECE_BYTES`,
+    `trial` true meanwhile), its first piece on torch's threads, its second on one, each
+    timed per ray, and the rest goes on with the faster of the two until the next trial
+    (a trial costs one piece, not a chunk, at the slower setting: on a busy machine a
+    chunk on two threads can take several times as long as on one)."""
 
     AGAIN = 16
     PARALLEL = 65536  # torch splits elementwise work among threads from 32,768 elements on
@@ -1156,7 +1157,7 @@ class _Threads:
         self.column = torch.ones(chunk, dtype=dtype) if self.auto and probe is None else None
         self.probe = probe or self._time
         self.trials, self.clock, self.per_ray, self.started = trials and self.auto, clock, {}, None
-        self.decided = None  # the chunk whose trial decided last
+        self.trying = None  # in a trial: the settings still to time after the current one
         if self.fixed:
             torch.set_num_threads(self.fixed)
 
@@ -1171,31 +1172,37 @@ class _Threads:
     def before(self, k):
         if not self.auto:
             return
-        phase = k % self.AGAIN
-        if phase == 0:
+        if k % self.AGAIN:
+            return
+        if self.trials:  # the trial: a piece on torch's threads, then one on one
+            self.chosen, self.trying = self.n, [1]
+        else:
             t_n = min(self.probe(self.n), self.probe(self.n))
             t_1 = min(self.probe(1), self.probe(1))
             self.chosen = 1 if t_1 < 0.9 * t_n else self.n
-            torch.set_num_threads(self.chosen)
-        elif self.trials and phase in (1, 2):  # the trials: torch's threads, then one
-            self.chosen = self.n if phase == 1 else 1
-            torch.set_num_threads(self.chosen)
+        torch.set_num_threads(self.chosen)
+
+    @property
+    def trial(self):
+        """True while a trial runs (the chunk then goes in pieces)."""
+        return self.trying is not None
 
     def start(self):
         """A piece of a chunk starts (its clock, for the trials)."""
         self.started = self.clock()
 
     def done(self, k, rays):
-        """A piece of chunk k, of `rays` rays, is done: in a trial its time per ray is kept;
-        after the second trial's first piece the faster setting goes on."""
-        phase = k % self.AGAIN
-        if not self.trials or phase not in (1, 2) or self.decided == k:
+        """A piece of chunk k, of `rays` rays, is done: in a trial its time per ray is kept,
+        and the next setting tried, or after the last the faster one goes on."""
+        if self.trying is None:
             return
         self.per_ray[self.chosen] = (self.clock() - self.started) / max(rays, 1)
-        if phase == 2:
-            self.decided = k
+        if self.trying:
+            self.chosen = self.trying.pop(0)
+        else:
+            self.trying = None
             self.chosen = 1 if self.per_ray[1] < self.per_ray.get(self.n, math.inf) else self.n
-            torch.set_num_threads(self.chosen)
+        torch.set_num_threads(self.chosen)
 
     def close(self):
         if torch.get_num_threads() != self.n:

@@ -175,41 +175,42 @@ def test_auto_threads_keep_torchs_count_unless_one_is_clearly_faster(two_threads
     assert not tracer_module._Threads("auto", 4096, torch.float32, probe).auto
 
 
-def test_auto_threads_check_the_probes_guess_on_the_chunks_themselves(two_threads):
-    """With trials (a trace's chunks): after the probe's guess, one chunk on torch's threads
-    and the first piece of the next on a single thread are timed per ray, and the faster
-    goes on until the next guess; the probe alone (a 5 % gain for n threads) would have
-    kept n threads on a machine where the chunks run twice as fast on one."""
+def test_auto_threads_are_chosen_on_the_chunks_themselves(two_threads):
+    """With trials (a trace's chunks), every 16 chunks: the chunk's first piece on torch's
+    threads and its second on a single thread are timed per ray, and the faster goes on
+    until the next trial; the probe (which sees a 5 % gain for n threads) is not asked,
+    and would have kept n threads on a machine where the chunks run twice as fast on one."""
     n = torch.get_num_threads()
     now = {"t": 0.0}
     cost = {"busy": True}
+    asked = []
 
-    def probe(threads):  # the probe sees n threads 5 % faster
+    def probe(threads):
+        asked.append(threads)
         return 0.95 if threads == n else 1.0
 
     def clock():
         return now["t"]
 
     pool = tracer_module._Threads("auto", 131072, torch.float32, probe, trials=True, clock=clock)
-    plan, pieces = [], []  # the threads each chunk started with, and those of its last piece
+    ran = []  # per chunk, per piece: (threads, in a trial)
     for k in range(40):
         cost["busy"] = k < 20  # busy for the first 20 chunks, quiet after
         pool.before(k)
-        threads = torch.get_num_threads()
-        plan.append(threads)
-        for piece in (250, 750):  # two pieces of each chunk: the trial decides after the first
+        ran.append([])
+        for piece in (250, 250, 500):
+            threads = torch.get_num_threads()
+            ran[k].append((threads, pool.trial))
             pool.start()
             per_ray = (2.0 if threads == n else 1.0) if cost["busy"] else (0.6 if threads == n else 1.0)
             now["t"] += per_ray * piece
             pool.done(k, piece)
-            threads = torch.get_num_threads()
-        pieces.append(threads)
-    assert plan[0] == n and plan[1] == n and plan[2] == 1  # the guess, then the two trials
-    assert set(plan[3:16]) == {1}  # busy: one thread was twice as fast
-    assert plan[16:19] == [n, n, 1]  # the next guess and trials (the last one still busy)
-    assert set(plan[19:32]) == {1}
-    assert plan[32:35] == [n, n, 1] and set(plan[35:]) == {n}  # quiet: n threads won the trial
-    assert pieces[2] == 1 and pieces[34] == n  # decided after the trial chunk's first piece
+    assert not asked
+    trial = [(n, True), (1, True)]
+    assert ran[0] == trial + [(1, False)]  # busy: one thread was twice as fast
+    assert all(r == [(1, False)] * 3 for r in ran[1:16])
+    assert ran[16] == trial + [(1, False)] and all(r == [(1, False)] * 3 for r in ran[17:32])  # still busy
+    assert ran[32] == trial + [(n, False)] and all(r == [(n, False)] * 3 for r in ran[33:])  # quiet: n won
     pool.close()
     assert torch.get_num_threads() == n
 
