@@ -17,6 +17,8 @@ Timed, for the project (`core.tracer.trace`, prepared `Rays`, traced `--chunk` r
   - float64 forward on one thread (numpy's element-wise kernels, optiland's, use one core);
   - float64 forward with the compiled loops off (`core.compiled.ENABLED = False`): the
     torch path that gradients take, what the loops gain in the same run;
+  - float64 forward through an aspheric doublet (`ASPHERE`: the same beam over 0.9 of its
+    24 mm, onto a detector at z = 60 mm), with the loops and without;
   - float64 and float32, forward + backward: the lens built with its first radius a 0-d
     tensor that requires grad, the loss the detector image's second moment,
     sum over pixels of power x (x^2 + y^2) at the pixel centre (the power-weighted sum of
@@ -74,7 +76,11 @@ START_Z = -5.0
 DETECTOR_SIZE = 2.0  # mm, square
 DETECTOR_PIXELS = 256
 REST = 0.5  # s between timed cases (see `rounds`)
-HEIGHTS = (0.0, 0.1, 0.3, 0.5, 0.7, 0.8, 0.9)  # of the lens's radius, along y, for the printed agreement
+HEIGHTS = (0.0, 0.1, 0.3, 0.5, 0.7, 0.8, 0.9)
+# An aspheric doublet: conic k = -0.6 with A4..A8 in front, A4, A6 on the cemented face.
+ASPHERE = dict(surfaces=[{"radius": 28.0, "conic": -0.6, "aspheric": [2e-5, -3e-8, 1e-11]},
+                         {"radius": -40.0, "aspheric": [-1e-5, 4e-8]}, {"radius": -120.0, "conic": 2.0}],
+               thickness=[8.0, 3.0], glass=["N-BK7", "N-SF6HT"], diameter=24.0)  # of the lens's radius, along y, for the printed agreement
 
 
 def core_version():
@@ -291,6 +297,26 @@ def main():
             finally:
                 compiled.ENABLED = True
 
+        # An aspheric doublet (the lens of tests/test_compiled.py): what the loops gain where
+        # each aspheric face's hit is a Newton iteration.
+        asphere = Lens("aspheric doublet", ASPHERE["surfaces"], ASPHERE["thickness"], ASPHERE["glass"],
+                       ASPHERE["diameter"])
+        asphere_scene = Scene(sources=[], elements=[asphere], detector=Detector(
+            [0.0, 0.0, 60.0], [0.0, 0.0, -1.0], [DETECTOR_SIZE * 10, DETECTOR_SIZE * 10], [DETECTOR_PIXELS] * 2))
+        scaled = spiral(args.rays)
+        scaled[:, :2] *= ASPHERE["diameter"] / DIAMETER
+        asphere_rays = make_rays(scaled, torch.float64)
+
+        def forward_asphere(on):
+            def run():
+                compiled.ENABLED = on
+                try:
+                    with torch.no_grad():
+                        trace(asphere_scene, asphere_rays, dtype=torch.float64, chunk=args.chunk)
+                finally:
+                    compiled.ENABLED = True
+            return run
+
         def forward_backward(dtype):
             def run():
                 radius = torch.tensor(RADII[0], dtype=torch.float64, requires_grad=True)
@@ -307,6 +333,8 @@ def main():
             "project float64 forward, 1 thread": forward_one_thread,
             "project float64 forward, all rays in one chunk": forward(torch.float64, max(args.rays, 1)),
             "project float64 forward, torch only (core.compiled off)": forward_torch_only,
+            "project float64 forward, aspheric doublet": forward_asphere(True),
+            "project float64 forward, aspheric doublet, torch only": forward_asphere(False),
             "project float64 forward + backward": forward_backward(torch.float64),
             "project float32 forward + backward": forward_backward(torch.float32),
         }

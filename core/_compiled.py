@@ -55,12 +55,138 @@ def _snell(L, M, N, nx, ny, nz, mu):
     return scale * L + g * nx, scale * M + g * ny, scale * N + g * nz, tir, 0.0 if tir else root
 
 
+@numba.njit(nogil=True, cache=True, error_model="numpy", inline="always")
+def _sag(r2, c, k, A):
+    """`Sag.sag`: z at squared radius r2 and dz/d(r^2) (`kernels.conic_sag`, the square
+    root 0 beyond the rim, then `kernels.even_asphere` by Horner's rule, A = A4, A6, ...)."""
+    u = 1.0 - (1.0 + k) * c * c * r2
+    s = np.sqrt(u) if u > 0 else 0.0
+    z = c * r2 / (1.0 + s)
+    slope = c / (2.0 * s) if 2.0 * s != 0 else 0.0
+    n = A.shape[0]
+    value, rise = 0.0, 0.0
+    for i in range(n - 1, -1, -1):
+        if i < n - 1:
+            value = (value + A[i]) * r2
+            rise = rise * r2 + (i + 2) * A[i]
+        else:
+            value = A[i] * r2
+            rise = (i + 2) * A[i]
+    return z + value * r2, slope + rise * r2
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy", inline="always")
+def _sag_f(x, y, z, L, M, N, t, c, k, A):
+    """`Sag._f`: f(t) = z(t) - sag(r(t)^2) along the ray and df/dt."""
+    px, py, pz = x + t * L, y + t * M, z + t * N
+    zs, slope = _sag(px * px + py * py, c, k, A)
+    return pz - zs, N - 2.0 * slope * (px * L + py * M)
+
+
 @numba.njit(nogil=True, cache=True, error_model="numpy")
-def front(origin, direction, position, frame, identity, c, k, R, z_lo, edge_z0, edge_z1, edge_index, t_out, mask,
-          front_out, index, point, normal, lo, hi):
+def _asphere_hit(x, y, z, L, M, N, c, k, A, R2, slab_lo, slab_hi, reach, leaving, scale, ulps):
+    """`Sag.local_intersect` of an asphere (local columns, vertex at the origin) inside the
+    radius sqrt(R2): the conic's roots as the start (`leaving`: the ray starts on the
+    surface, its ~0 root is not a hit; `scale`: the magnitude of the world coordinates
+    its start was rounded in), then `Sag._newton` for this ray: bracketed by the slab
+    slab_lo..slab_hi and the cylinder of radius `reach`, at most 32 steps, a step that
+    leaves the bracket a bisection, stopping when a step moves t by at most `ulps` units
+    in the last place. Returns (t, hit), t = 0 for a miss."""
+    eps = np.finfo(np.float64).eps
+    sphere = k == 0
+    if sphere:
+        F = c * ((x * x + y * y) + z * z) - 2.0 * z
+        G = N - c * ((x * L + y * M) + z * N)
+        H = c * ((L * L + M * M) + N * N)
+    else:
+        ck0 = c * (1.0 + k)
+        F = c * (x * x + y * y) + (ck0 * z - 2.0) * z
+        G = N - (c * (x * L + y * M) + (ck0 * z) * N)
+        H = c * (L * L + M * M) + (ck0 * N) * N
+    disc = G * G - H * F
+    real = disc >= 0
+    q = G + np.copysign(np.sqrt(max(disc, TINY)), G)
+    t1 = F / q
+    t2 = q / H if H != 0 else np.inf
+    rho = max(max(abs(x), abs(y)), abs(z))
+    sc = max(scale, rho)
+    bound = 32.0 * eps * (2.0 * sc * (1.0 + abs(c) * rho) + abs(c) * rho * rho + 2.0 * abs(z))
+    tol = bound / max(abs(q), TINY)
+    ck = c * (1.0 + k)
+    xa, ya = x + t1 * L, y + t1 * M
+    ok1 = (real and t1 > tol and np.isfinite(t1) and ck * (z + t1 * N) <= 1.0 and xa * xa + ya * ya <= R2
+           and not leaving)
+    xb, yb = x + t2 * L, y + t2 * M
+    ok2 = real and t2 > tol and np.isfinite(t2) and ck * (z + t2 * N) <= 1.0 and xb * xb + yb * yb <= R2
+    use1 = ok1 and (not ok2 or t1 <= t2)
+    started = use1 or ok2
+    t_start = t1 if use1 else (t2 if ok2 else 0.0)
+    # The bracket: the ray's span inside the slab and inside the cylinder r <= reach.
+    inv = 1.0 / (N if abs(N) > 0 else 1e-300)
+    a, b = (slab_lo - z) * inv, (slab_hi - z) * inv
+    lo, hi = min(a, b), max(a, b)
+    aa = L * L + M * M
+    bb = x * L + y * M
+    cc = (x * x + y * y) - reach * reach
+    dd = bb * bb - aa * cc
+    ring = dd >= 0 and aa > 0
+    qe = -(bb + np.copysign(np.sqrt(dd) if dd > 0 else 0.0, bb))
+    ta = qe / aa if aa != 0 else 0.0
+    tb = cc / qe if qe != 0 else 0.0
+    if ring:
+        lo, hi = max(lo, min(ta, tb)), min(hi, max(ta, tb))
+    elif not x * x + y * y <= reach * reach:
+        hi = -1.0  # never inside the cylinder
+    lo = max(lo, tol * 4)
+    f_lo, _ = _sag_f(x, y, z, L, M, N, lo, c, k, A)
+    f_hi, _ = _sag_f(x, y, z, L, M, N, hi, c, k, A)
+    if not (lo < hi and f_lo * f_hi <= 0 and np.isfinite(f_lo) and np.isfinite(f_hi)):
+        return 0.0, False
+    t = t_start if started and t_start > lo and t_start < hi else 0.5 * (lo + hi)
+    sign_lo = np.sign(f_lo)
+    for _ in range(32):  # (sag.NEWTON_STEPS)
+        f, df = _sag_f(x, y, z, L, M, N, t, c, k, A)
+        if np.sign(f) == sign_lo:
+            lo = t
+        else:
+            hi = t
+        new = t - (f / df if df != 0 else 0.0)
+        if not (new >= lo and new <= hi) or df == 0:
+            new = 0.5 * (lo + hi)
+        moved = abs(new - t)
+        t = new
+        if not moved > ulps * eps * max(abs(t), 1e-30):
+            break
+    xh, yh = x + t * L, y + t * M
+    return t, xh * xh + yh * yh <= R2 and t > tol
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy", inline="always")
+def _asphere_normal(x, y, c, k, A):
+    """`Sag.normal_columns` of an asphere: (g x, g y, -1) / sqrt(1 + g^2 r^2), g = 2 dz/d(r^2)."""
+    r2 = x * x + y * y
+    _, slope = _sag(r2, c, k, A)
+    g = 2.0 * slope
+    inv = 1.0 / np.sqrt(1.0 + g * g * r2)
+    return g * x * inv, g * y * inv, -inv
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy", inline="always")
+def _asphere_residual(x, y, z, c, k, A):
+    """`Sag.local_residual` of an asphere: |z - sag| / sqrt(1 + 4 slope^2 r^2)."""
+    r2 = x * x + y * y
+    zs, slope = _sag(r2, c, k, A)
+    return abs(z - zs) / np.sqrt(1.0 + 4.0 * slope * slope * r2)
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def front(origin, direction, position, frame, identity, c, k, A, slab, ulps, R, z_lo, edge_z0, edge_z1, edge_index,
+          t_out, mask, front_out, index, point, normal, lo, hi):
     """The first hits of rays lo..hi (world `origin`, `direction` `[m, 3]`), all starting
-    before a lens (below z_lo in its frame), on its first surface, a conic of curvature
-    c and conic constant k inside the radius R, or on its edge (the cylinder r = R for
+    before a lens (below z_lo in its frame), on its first surface (curvature c, conic
+    constant k, aspheric coefficients A: none, a conic; else an asphere, whose slab,
+    `(z_lo, z_hi, reach)` of `Sag._bracket_slab`, brackets its Newton iteration, which
+    stops at `ulps`) inside the radius R, or on its edge (the cylinder r = R for
     edge_z0 <= z <= edge_z1), as `Lens.intersect` finds them, in a hit record
     (`make_hit`): writes `t_out` (inf for a miss), `mask`, `front_out` (a hit from the
     side the normal points to), `index` (0 the surface, `edge_index` the edge, -1 a
@@ -71,6 +197,7 @@ def front(origin, direction, position, frame, identity, c, k, R, z_lo, edge_z0, 
     the hits' (`Sag.local_residual`, `Cylinder.residual`). In blocks, with no branch in
     the loop over rays, as `onward`."""
     sphere = k == 0
+    aspheric = A.shape[0] > 0
     ck = c * (1.0 + k)
     R2 = R * R
     eps = np.finfo(np.float64).eps
@@ -83,6 +210,14 @@ def front(origin, direction, position, frame, identity, c, k, R, z_lo, edge_z0, 
             i = b0 + q
             S[_OX + q], S[_OY + q], S[_OZ + q] = origin[i, 0], origin[i, 1], origin[i, 2]
             S[_DX + q], S[_DY + q], S[_DZ + q] = direction[i, 0], direction[i, 1], direction[i, 2]
+        if aspheric:  # the asphere's roots first (an iteration: its own loop, the others stay vectorized)
+            for q in range(nb):
+                ox, oy, oz = S[_OX + q], S[_OY + q], S[_OZ + q]
+                x, y, z, L, M, N = _to_local(ox - position[0], oy - position[1], oz - position[2], S[_DX + q],
+                                             S[_DY + q], S[_DZ + q], frame, identity)
+                scale = max(max(abs(ox), abs(oy)), abs(oz))
+                t, ok = _asphere_hit(x, y, z, L, M, N, c, k, A, R2, slab[0], slab[1], slab[2], False, scale, ulps)
+                S[_AT + q], S[_AOK + q] = t, 1.0 if ok else 0.0
         for q in range(nb):
             ox, oy, oz, dx, dy, dz = S[_OX + q], S[_OY + q], S[_OZ + q], S[_DX + q], S[_DY + q], S[_DZ + q]
             x, y, z, L, M, N = _to_local(ox - position[0], oy - position[1], oz - position[2], dx, dy, dz, frame,
@@ -93,6 +228,8 @@ def front(origin, direction, position, frame, identity, c, k, R, z_lo, edge_z0, 
             x2, y2 = x + t2 * L, y + t2 * M
             twice = (real and t2 > 0 and ck * (z + t2 * N) <= 1.0 and x2 * x2 + y2 * y2 <= R2
                      and (not ok1 or t2 < t1))
+            if aspheric:
+                t1, ok1, twice = S[_AT + q], S[_AOK + q] != 0, False
             S[_BAD + q] = 1.0 if (not z < z_lo) or twice else 0.0
             # The edge (`Cylinder.local_intersect`, `kernels.cylinder_roots`).
             a = L * L + M * M
@@ -128,6 +265,13 @@ def front(origin, direction, position, frame, identity, c, k, R, z_lo, edge_z0, 
             S[_T + q], S[_OK + q] = t if hit else np.inf, (2.0 if on_edge else 1.0) if hit else 0.0
             S[_PX + q], S[_PY + q], S[_PZ + q] = px, py, pz
             S[_HX + q], S[_HY + q], S[_HZ + q] = nx, ny, nz
+        if aspheric:  # the asphere's own normals and residuals at its hits
+            for q in range(nb):
+                if S[_OK + q] == 1.0:
+                    x, y, z, _, _, _ = _to_local(S[_PX + q] - position[0], S[_PY + q] - position[1],
+                                                 S[_PZ + q] - position[2], 0.0, 0.0, 0.0, frame, identity)
+                    S[_HX + q], S[_HY + q], S[_HZ + q] = _asphere_normal(x, y, c, k, A)
+                    S[_RES + q] = _asphere_residual(x, y, z, c, k, A)
         for q in range(nb):
             i = b0 + q
             bad = bad or S[_BAD + q] != 0
@@ -183,17 +327,20 @@ BLOCK = 256  # rays per block: the block's columns stay in the first-level cache
 _X, _Y, _Z, _L, _M, _N, _COS, _MU, _WORST, _LIVE, _G, _J, _THROUGH, _TIR, _TRAVEL, _NX, _NY, _NZ = (
     r * BLOCK for r in range(18))
 # The rows of `front`'s block: the rays, then what it finds.
-_F_ROWS = 16
-_OX, _OY, _OZ, _DX, _DY, _DZ, _BAD, _RES, _T, _OK, _PX, _PY, _PZ, _HX, _HY, _HZ = (r * BLOCK for r in range(_F_ROWS))
+_F_ROWS = 18
+_OX, _OY, _OZ, _DX, _DY, _DZ, _BAD, _RES, _T, _OK, _PX, _PY, _PZ, _HX, _HY, _HZ, _AT, _AOK = (
+    r * BLOCK for r in range(_F_ROWS))
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
-def onward(point, ray, normal, curv, conic, vz, again_from, index, per_ray, R2, z_hi, position, frame, identity,
-           origin, direction, gap, leave, clear, tir, travel, keep, hits, lo, hi):
+def onward(point, ray, normal, curv, conic, asph, A, slab, ulps, vz, again_from, index, per_ray, R2, z_hi, position,
+           frame, identity, origin, direction, gap, leave, clear, tir, travel, keep, hits, lo, hi):
     """`Lens._onward` from the first surface for rays lo..hi: `point`, `ray` and `normal`
     `[m, 3]` their hits on surface 0, their directions and the normals there, in the
     world (in the lens frame as `Lens._local_columns` finds them); per surface j `curv[j]`,
-    `conic[j]`, vertex `vz[j]` and `again_from[j]` (the check that a ray leaving surface
+    `conic[j]`, whether it is an asphere (`asph[j]`: its coefficients `A[j]`, zeros
+    after its own, its Newton bracket `slab[j]` and stop `ulps[j]`, as in `front`),
+    vertex `vz[j]` and `again_from[j]` (the check that a ray leaving surface
     j does not meet it again is skipped where the ray's cos_t exceeds it: inf, always
     checked); `index [N + 1, m or 1]` the media's indices (gap 0 before the lens, N after
     it; `per_ray`: a column per ray). Writes each ray's final state, in the world:
@@ -229,7 +376,16 @@ def onward(point, ray, normal, curv, conic, vz, again_from, index, per_ray, R2, 
             S[_THROUGH + q], S[_G + q], S[_J + q] = 0.0, 0.0, 0.0
         for s in range(n_surf):
             c, k = curv[s], conic[s]
-            if c > 0:  # 1. Not again on surface s.
+            if asph[s]:  # 1. Not again on surface s (an asphere: searched again, as `Sag.local_intersect`).
+                vs = vz[s]
+                for q in range(nb):
+                    _, again = _asphere_hit(S[_X + q], S[_Y + q], S[_Z + q] - vs, S[_L + q], S[_M + q], S[_N + q], c, k,
+                                            A[s], R2, slab[s, 0], slab[s, 1], slab[s, 2], True, 0.0, ulps[s])
+                    hand = S[_LIVE + q] != 0 and again
+                    S[_G + q] = s + 1.0 if hand else S[_G + q]
+                    S[_J + q] = s * 1.0 if hand else S[_J + q]
+                    S[_LIVE + q] = 0.0 if hand else S[_LIVE + q]
+            elif c > 0:  # 1. Not again on surface s.
                 af, ck, vs, sphere = again_from[s], c * (1.0 + k), vz[s], k == 0
                 for q in range(nb):
                     zz = S[_Z + q] - vs
@@ -252,7 +408,9 @@ def onward(point, ray, normal, curv, conic, vz, again_from, index, per_ray, R2, 
             c, k = curv[s + 1], conic[s + 1]
             ck, vs, sphere = c * (1.0 + k), vz[s + 1], k == 0
             _mu(S, index, per_ray, s + 1, b0, nb)
-            for q in range(nb):
+            if asph[s + 1]:
+                _asphere_step(S, nb, s, c, k, A[s + 1], slab[s + 1], ulps[s + 1], vs, R2)
+            for q in range(nb if not asph[s + 1] else 0):
                 zz = S[_Z + q] - vs
                 xq, yq, Lq, Mq, Nq = S[_X + q], S[_Y + q], S[_L + q], S[_M + q], S[_N + q]
                 t, _, real = _roots(xq, yq, zz, Lq, Mq, Nq, c, k, sphere)
@@ -309,6 +467,36 @@ def onward(point, ray, normal, curv, conic, vz, again_from, index, per_ray, R2, 
     for q in range(BLOCK):
         out = max(out, S[_WORST + q])
     return out
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _asphere_step(S, nb, s, c, k, A, slab, ulps, vs, R2):
+    """`onward`'s step 2 and 3 where the next surface (s + 1, vertex at vs) is an asphere:
+    its hit (`_asphere_hit`), inside the aperture, the residual, the refraction."""
+    for q in range(nb):
+        zz = S[_Z + q] - vs
+        xq, yq, Lq, Mq, Nq = S[_X + q], S[_Y + q], S[_L + q], S[_M + q], S[_N + q]
+        t, ok = _asphere_hit(xq, yq, zz, Lq, Mq, Nq, c, k, A, R2, slab[0], slab[1], slab[2], False, 0.0, ulps)
+        xn, yn, zn = xq + t * Lq, yq + t * Mq, zz + t * Nq
+        ok = ok and xn * xn + yn * yn <= R2
+        going = S[_LIVE + q] != 0
+        hand = going and not ok
+        moved = going and ok
+        S[_G + q] = s + 1.0 if hand else S[_G + q]
+        S[_J + q] = s * 1.0 if hand else S[_J + q]
+        S[_TRAVEL + q] = t if moved else np.nan
+        if moved:
+            S[_WORST + q] = max(S[_WORST + q], _asphere_residual(xn, yn, zn, c, k, A))
+            S[_X + q], S[_Y + q], S[_Z + q] = xn, yn, zn + vs
+            nx, ny, nz = _asphere_normal(xn, yn, c, k, A)
+            L2, M2, N2, refl, ct = _snell(Lq, Mq, Nq, nx, ny, nz, S[_MU + q])
+            S[_L + q], S[_M + q], S[_N + q], S[_COS + q] = L2, M2, N2, ct
+            if refl:
+                S[_TIR + q] = 1.0
+                S[_G + q], S[_J + q] = s + 1.0, s + 1.0
+            S[_LIVE + q] = 0.0 if refl else 1.0
+        else:
+            S[_LIVE + q] = 0.0
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy", inline="always")

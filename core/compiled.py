@@ -6,8 +6,9 @@ its image, each in one loop per ray.
 element-wise torch operations per surface, and `core.detector.Detector` finds its hits and
 splats them in a dozen more: each operation a pass over memory. Where nothing requires
 grad and the rays are on the CPU in float64, the same steps run here, ray by ray, in the
-same order. For a lens, its surfaces must be conics (spheres or conics, no aspheric
-terms) and Fresnel off (its roulette draws from the trace's generator). Everything else, gradients
+same order (an asphere's Newton iteration per ray, stopping where that ray has
+converged). For a lens, Fresnel must be off (its roulette draws from the trace's
+generator). Everything else, gradients
 included, takes the torch path, which stays the reference (tests/test_compiled.py
 compares the two on every branch).
 
@@ -94,6 +95,14 @@ def _frame(surface):
     return _np(surface.position), _np(frame), bool(surface.identity)
 
 
+def _asphere(surface):
+    """(A, slab, ulps) of a sag surface for the loops: its aspheric coefficients (empty
+    for a conic), its Newton bracket `(z_lo, z_hi, reach)` and stop (`Sag.newton_ulps`)."""
+    if not surface.aspheric_terms:
+        return np.zeros(0), np.zeros(3), 0.0
+    return _np(surface.aspheric.to(torch.float64)), np.array(surface._bracket_slab(), np.float64), float(surface.newton_ulps)
+
+
 def _split(m, work):
     """`work(lo, hi)` over rows 0..m: on the calling thread, or with `THREADS` above one
     (None: torch's count within the CPUs this process may use) in pieces of PIECE rows
@@ -129,6 +138,7 @@ def front(lens, z_lo, origin, direction):
     surface, edge = lens.lens_surfaces[0], lens.edge
     position, frame, identity = _frame(surface)
     c, k = float(surface.curvature), float(surface.conic)
+    A, slab, ulps = _asphere(surface)
     R, z0, z1, edge_index = lens.diameter / 2, float(edge.z0), float(edge.z1), len(lens.lens_surfaces)
     t = np.empty(m)
     mask = np.empty(m, np.bool_)
@@ -139,8 +149,8 @@ def front(lens, z_lo, origin, direction):
     shares = []  # (status, residual) of each thread's share
 
     def work(lo, hi):
-        shares.append(_k.front(o, d, position, frame, identity, c, k, R, z_lo, z0, z1, edge_index, t, mask, front,
-                               index, point, normal, lo, hi))
+        shares.append(_k.front(o, d, position, frame, identity, c, k, A, slab, ulps, R, z_lo, z0, z1, edge_index, t,
+                               mask, front, index, point, normal, lo, hi))
     _split(m, work)
     if any(s for s, _ in shares):
         return None
@@ -162,6 +172,13 @@ def onward(lens, point, ray, normal, index, per_ray, again_from, vz, keep=False)
     p, r, n_hit = _np(point), _np(ray), _np(normal)
     curv = np.array([float(s.curvature) for s in surfaces])
     conic = np.array([float(s.conic) for s in surfaces])
+    spheres = [_asphere(s) for s in surfaces]
+    asph = np.array([a.shape[0] > 0 for a, _, _ in spheres])
+    A = np.zeros((N, max(1, max(a.shape[0] for a, _, _ in spheres))))
+    for j, (a, _, _) in enumerate(spheres):
+        A[j, :a.shape[0]] = a  # (zeros after: Horner's rule gives the same numbers)
+    slab = np.array([b for _, b, _ in spheres])
+    ulps = np.array([u for _, _, u in spheres])
     position, frame, identity = _frame(surfaces[0])
     R2 = (lens.diameter / 2) ** 2
     z_hi = float(lens._z_range()[1])
@@ -178,8 +195,9 @@ def onward(lens, point, ray, normal, index, per_ray, again_from, vz, keep=False)
     worst = []  # the largest residual of each thread's share
 
     def work(lo, hi):
-        worst.append(_k.onward(p, r, n_hit, curv, conic, vz, again_from, n, per_ray, R2, z_hi, position, frame,
-                               identity, origin, direction, gap, leave, clear, tir, travel, keep, hits, lo, hi))
+        worst.append(_k.onward(p, r, n_hit, curv, conic, asph, A, slab, ulps, vz, again_from, n, per_ray, R2, z_hi,
+                               position, frame, identity, origin, direction, gap, leave, clear, tir, travel, keep, hits,
+                               lo, hi))
     _split(m, work)
     return dict(origin=torch.from_numpy(origin), direction=torch.from_numpy(direction), gap=torch.from_numpy(gap),
                 leave=torch.from_numpy(leave), clear=torch.from_numpy(clear), tir=torch.from_numpy(tir),

@@ -461,12 +461,11 @@ class Lens(Element):
 
     def _compiled(self, m, *tensors):
         """Whether `m` rays (with these tensors of theirs) take the compiled path
-        (`core.compiled`): no aspheric surface, and `compiled.wanted` (enough rays,
-        float64 on the CPU, nothing requiring grad)."""
-        if any(s.aspheric_terms for s in self.lens_surfaces):
-            return False
+        (`core.compiled`): `compiled.wanted` (enough rays, float64 on the CPU, nothing
+        requiring grad)."""
         return compiled.wanted(m, *tensors, self.position, self.axis, *self.thickness,
-                                 *(v for s in self.lens_surfaces for v in (s.radius_of_curvature, s.conic, s.position)))
+                               *(v for s in self.lens_surfaces for v in (s.radius_of_curvature, s.conic, s.aspheric,
+                                                                         s.position)))
 
     def _front_hits(self, o, d, z_lo):
         """Hits on the first surface (a conic) of rays that all start before the solid

@@ -151,6 +151,35 @@ def test_compiled_lens_traces_equal_the_torch_path(monkeypatch, calls, case):
     assert_same_trace(ref, got, atol=1e-7 if case == "strong singlet (TIR)" else 1e-11)
 
 
+ASPHERE_LENS = dict(surfaces=[{"radius": 28.0, "conic": -0.6, "aspheric": [2e-5, -3e-8, 1e-11]},
+                              {"radius": -40.0, "aspheric": [-1e-5, 4e-8]}, {"radius": -120.0, "conic": 2.0}],
+                    thickness=[8.0, 3.0], glass=["N-BK7", "N-SF6HT"], diameter=24.0)
+
+
+def test_compiled_aspheres_hit_their_sag_and_equal_the_torch_path(monkeypatch, calls):
+    """A doublet with an aspheric front (conic k = -0.6 and A4..A8) and an aspheric
+    cemented face: in the compiled loops, every drawn hit on them satisfies z = sag(r)
+    (tests/lens_reference.py's sag, NumPy) to 1e-12 mm, and the trace (40,000 rays,
+    misses and edge hits among them) equals the torch path's to 1e-11."""
+    lens = Lens("asph", **ASPHERE_LENS)
+    scene = Scene([], [lens], Detector([0.0, 0.0, 70.0], [0.0, 0.0, -1.0], [120.0, 120.0], (64, 64)))
+    o, d = wide_rays(40000, seed=11, spread=14.0, angle=0.3)
+    rays = Rays(torch.tensor(o), torch.tensor(d), wavelength=torch.full((40000,), 587.6, dtype=F64))
+    ref, got = both(monkeypatch, lambda: trace(scene, rays=rays, dtype=F64, keep_paths=3000))
+    assert calls["front"] and calls["onward"]
+    assert ref.stats["detected_rays"] > 10000 and ref.stats["absorbed_rays"] > 0  # (the edge)
+    segments = torch.bincount(ref.paths.ray)
+    assert int((segments[segments > 0] == 1).sum()) > 100  # drawn rays that miss the lens (straight to the detector)
+    assert_same_trace(ref, got)
+    end = got.paths.end.numpy()
+    for vz, spec in zip((0.0, 8.0), ASPHERE_LENS["surfaces"][:2]):
+        r2 = end[:, 0] ** 2 + end[:, 1] ** 2
+        sag = test_lens.ref.sag(r2, spec["radius"], spec.get("conic", 0.0), spec["aspheric"])
+        on = np.abs(end[:, 2] - vz - sag) < 1e-6
+        assert on.sum() > 1000
+        assert np.abs(end[on, 2] - vz - sag[on]).max() <= 1e-12
+
+
 def test_compiled_lens_keeps_optical_paths_and_absorption(monkeypatch, calls):
     """With absorption in the glasses and optical paths tracked (a coherent trace's
     bookkeeping), the powers after the glass agree with the torch path."""
