@@ -1138,7 +1138,7 @@ class _Threads:
     With `trials` (a trace's chunks: `start` before and `done` after each piece of one),
     the trace itself is timed instead, the probe's few operations being too short to see
     another process's share of a core: that chunk is traced in pieces (`PIECE_BYTES`,
-    `trial` true meanwhile), its first piece on torch's threads, its second on one, each
+    `trial` true meanwhile), its first piece on one thread, its second on torch's, each
     timed per ray, and the rest goes on with the faster of the two until the next trial
     (a trial costs one piece, not a chunk, at the slower setting: on a busy machine a
     chunk on two threads can take several times as long as on one)."""
@@ -1174,8 +1174,10 @@ class _Threads:
             return
         if k % self.AGAIN:
             return
-        if self.trials:  # the trial: a piece on torch's threads, then one on one
-            self.chosen, self.trying = self.n, [1]
+        if self.trials:  # the trial: a piece on one thread, then one on torch's threads (in
+            # that order: torch's idle threads spin for a while after a piece on them, and
+            # would slow a one-thread piece right after it)
+            self.chosen, self.trying = 1, [self.n]
         else:
             t_n = min(self.probe(self.n), self.probe(self.n))
             t_1 = min(self.probe(1), self.probe(1))

@@ -176,8 +176,8 @@ def test_auto_threads_keep_torchs_count_unless_one_is_clearly_faster(two_threads
 
 
 def test_auto_threads_are_chosen_on_the_chunks_themselves(two_threads):
-    """With trials (a trace's chunks), every 16 chunks: the chunk's first piece on torch's
-    threads and its second on a single thread are timed per ray, and the faster goes on
+    """With trials (a trace's chunks), every 16 chunks: the chunk's first piece on a single
+    thread and its second on torch's threads are timed per ray, and the faster goes on
     until the next trial; the probe (which sees a 5 % gain for n threads) is not asked,
     and would have kept n threads on a machine where the chunks run twice as fast on one."""
     n = torch.get_num_threads()
@@ -206,7 +206,7 @@ def test_auto_threads_are_chosen_on_the_chunks_themselves(two_threads):
             now["t"] += per_ray * piece
             pool.done(k, piece)
     assert not asked
-    trial = [(n, True), (1, True)]
+    trial = [(1, True), (n, True)]
     assert ran[0] == trial + [(1, False)]  # busy: one thread was twice as fast
     assert all(r == [(1, False)] * 3 for r in ran[1:16])
     assert ran[16] == trial + [(1, False)] and all(r == [(1, False)] * 3 for r in ran[17:32])  # still busy
