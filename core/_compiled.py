@@ -16,6 +16,13 @@ TINY = np.finfo(np.float64).tiny
 @numba.njit(nogil=True, cache=True, error_model="numpy", inline="always")
 def _roots(x, y, z, L, M, N, c, k, sphere):
     """`kernels.conic_roots` for one ray: (t1, t2, real); t2 = inf where H = 0."""
+    t1, t2, real, _ = _roots_q(x, y, z, L, M, N, c, k, sphere)
+    return t1, t2, real
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy", inline="always")
+def _roots_q(x, y, z, L, M, N, c, k, sphere):
+    """`_roots` and q (`kernels.conic_roots`'s fourth)."""
     if sphere:
         F = c * ((x * x + y * y) + z * z) - 2.0 * z
         G = N - c * ((x * L + y * M) + z * N)
@@ -29,7 +36,20 @@ def _roots(x, y, z, L, M, N, c, k, sphere):
     disc = G * G - H * F
     q = G + np.copysign(np.sqrt(max(disc, TINY)), G)
     t2 = q / H if H != 0 else np.inf
-    return F / q, t2, disc >= 0
+    return F / q, t2, disc >= 0, q
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy", inline="always")
+def _cylinder_roots(x, y, L, M, radius):
+    """`kernels.cylinder_roots` for one ray: (t1, t2, real), t1 <= t2."""
+    a = L * L + M * M
+    b = x * L + y * M
+    cc = (x * x + y * y) - radius * radius
+    disc = b * b - a * cc
+    q = -(b + np.copysign(np.sqrt(disc) if disc > 0 else 0.0, b))
+    ta = q / a if a != 0 else 0.0
+    tb = cc / q if q != 0 else 0.0
+    return min(ta, tb), max(ta, tb), disc >= 0 and a > 0
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy", inline="always")
@@ -93,21 +113,7 @@ def _asphere_hit(x, y, z, L, M, N, c, k, A, R2, slab_lo, slab_hi, reach, leaving
     leaves the bracket a bisection, stopping when a step moves t by at most `ulps` units
     in the last place. Returns (t, hit), t = 0 for a miss."""
     eps = np.finfo(np.float64).eps
-    sphere = k == 0
-    if sphere:
-        F = c * ((x * x + y * y) + z * z) - 2.0 * z
-        G = N - c * ((x * L + y * M) + z * N)
-        H = c * ((L * L + M * M) + N * N)
-    else:
-        ck0 = c * (1.0 + k)
-        F = c * (x * x + y * y) + (ck0 * z - 2.0) * z
-        G = N - (c * (x * L + y * M) + (ck0 * z) * N)
-        H = c * (L * L + M * M) + (ck0 * N) * N
-    disc = G * G - H * F
-    real = disc >= 0
-    q = G + np.copysign(np.sqrt(max(disc, TINY)), G)
-    t1 = F / q
-    t2 = q / H if H != 0 else np.inf
+    t1, t2, real, q = _roots_q(x, y, z, L, M, N, c, k, k == 0)
     rho = max(max(abs(x), abs(y)), abs(z))
     sc = max(scale, rho)
     bound = 32.0 * eps * (2.0 * sc * (1.0 + abs(c) * rho) + abs(c) * rho * rho + 2.0 * abs(z))
@@ -125,16 +131,9 @@ def _asphere_hit(x, y, z, L, M, N, c, k, A, R2, slab_lo, slab_hi, reach, leaving
     inv = 1.0 / (N if abs(N) > 0 else 1e-300)
     a, b = (slab_lo - z) * inv, (slab_hi - z) * inv
     lo, hi = min(a, b), max(a, b)
-    aa = L * L + M * M
-    bb = x * L + y * M
-    cc = (x * x + y * y) - reach * reach
-    dd = bb * bb - aa * cc
-    ring = dd >= 0 and aa > 0
-    qe = -(bb + np.copysign(np.sqrt(dd) if dd > 0 else 0.0, bb))
-    ta = qe / aa if aa != 0 else 0.0
-    tb = cc / qe if qe != 0 else 0.0
+    c1, c2, ring = _cylinder_roots(x, y, L, M, reach)
     if ring:
-        lo, hi = max(lo, min(ta, tb)), min(hi, max(ta, tb))
+        lo, hi = max(lo, c1), min(hi, c2)
     elif not x * x + y * y <= reach * reach:
         hi = -1.0  # never inside the cylinder
     lo = max(lo, tol * 4)
@@ -231,16 +230,8 @@ def front(origin, direction, position, frame, identity, c, k, A, slab, ulps, R, 
             if aspheric:
                 t1, ok1, twice = S[_AT + q], S[_AOK + q] != 0, False
             S[_BAD + q] = 1.0 if (not z < z_lo) or twice else 0.0
-            # The edge (`Cylinder.local_intersect`, `kernels.cylinder_roots`).
-            a = L * L + M * M
-            b = x * L + y * M
-            cc = (x * x + y * y) - R * R
-            disc = b * b - a * cc
-            ring = disc >= 0 and a > 0
-            qe = -(b + np.copysign(np.sqrt(disc) if disc > 0 else 0.0, b))
-            ta = qe / a if a != 0 else 0.0
-            tb = cc / qe if qe != 0 else 0.0
-            e1, e2 = min(ta, tb), max(ta, tb)
+            # The edge (`Cylinder.local_intersect`).
+            e1, e2, ring = _cylinder_roots(x, y, L, M, R)
             tol = 32.0 * eps * (max(max(abs(x), abs(y)), abs(z)) + R)
             z1, z2 = z + e1 * N, z + e2 * N
             ok_e1 = ring and e1 > tol and z1 >= edge_z0 and z1 <= edge_z1
@@ -418,12 +409,7 @@ def onward(point, ray, normal, curv, conic, asph, A, slab, ulps, vz, again_from,
                 r2 = xn * xn + yn * yn
                 ckz = ck * zn
                 ok = real and t > 0 and r2 <= R2 and ckz <= 1.0
-                going = S[_LIVE + q] != 0
-                hand = going and not ok
-                moved = going and ok
-                S[_G + q] = s + 1.0 if hand else S[_G + q]
-                S[_J + q] = s * 1.0 if hand else S[_J + q]
-                S[_TRAVEL + q] = t if moved else np.nan
+                moved = _arrive(S, q, s, ok, t)
                 res = abs(c * r2 + (ckz - 2.0) * zn) * 0.5
                 S[_WORST + q] = max(S[_WORST + q], res) if moved else S[_WORST + q]
                 S[_X + q] = xn if moved else xq
@@ -469,6 +455,19 @@ def onward(point, ray, normal, curv, conic, asph, A, slab, ulps, vz, again_from,
     return out
 
 
+@numba.njit(nogil=True, cache=True, error_model="numpy", inline="always")
+def _arrive(S, q, s, ok, t):
+    """Row q of a block, if still going, meets surface s + 1 at t (`ok`), its distance
+    through the gap kept, or is handed back on surface s, in gap s + 1: whether it moved."""
+    going = S[_LIVE + q] != 0
+    hand = going and not ok
+    S[_G + q] = s + 1.0 if hand else S[_G + q]
+    S[_J + q] = s * 1.0 if hand else S[_J + q]
+    moved = going and ok
+    S[_TRAVEL + q] = t if moved else np.nan
+    return moved
+
+
 @numba.njit(nogil=True, cache=True, error_model="numpy")
 def _asphere_step(S, nb, s, c, k, A, slab, ulps, vs, R2):
     """`onward`'s step 2 and 3 where the next surface (s + 1, vertex at vs) is an asphere:
@@ -479,12 +478,7 @@ def _asphere_step(S, nb, s, c, k, A, slab, ulps, vs, R2):
         t, ok = _asphere_hit(xq, yq, zz, Lq, Mq, Nq, c, k, A, R2, slab[0], slab[1], slab[2], False, 0.0, ulps)
         xn, yn, zn = xq + t * Lq, yq + t * Mq, zz + t * Nq
         ok = ok and xn * xn + yn * yn <= R2
-        going = S[_LIVE + q] != 0
-        hand = going and not ok
-        moved = going and ok
-        S[_G + q] = s + 1.0 if hand else S[_G + q]
-        S[_J + q] = s * 1.0 if hand else S[_J + q]
-        S[_TRAVEL + q] = t if moved else np.nan
+        moved = _arrive(S, q, s, ok, t)
         if moved:
             S[_WORST + q] = max(S[_WORST + q], _asphere_residual(xn, yn, zn, c, k, A))
             S[_X + q], S[_Y + q], S[_Z + q] = xn, yn, zn + vs
