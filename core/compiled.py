@@ -8,9 +8,8 @@ splats them in a dozen more: each operation a pass over memory. Where nothing re
 grad and the rays are on the CPU in float64, the same steps run here, ray by ray, in the
 same order (an asphere's Newton iteration per ray, stopping where that ray has
 converged). For a lens, Fresnel must be off (its roulette draws from the trace's
-generator). Everything else, gradients
-included, takes the torch path, which stays the reference (tests/test_compiled.py
-compares the two on every branch).
+generator). Everything else, gradients and float32 included, takes the torch path, which
+stays the reference (tests/test_compiled.py compares the two on every branch).
 
 Optional: without numba, `available()` is False and everything runs in torch, as it also
 does in traces of fewer than `FROM_RAYS` rays (numba's import and the loading of the
@@ -100,7 +99,8 @@ def _asphere(surface):
     for a conic), its Newton bracket `(z_lo, z_hi, reach)` and stop (`Sag.newton_ulps`)."""
     if not surface.aspheric_terms:
         return np.zeros(0), np.zeros(3), 0.0
-    return _np(surface.aspheric.to(torch.float64)), np.array(surface._bracket_slab(), np.float64), float(surface.newton_ulps)
+    slab = np.array(surface._bracket_slab(), np.float64)
+    return _np(surface.aspheric.to(torch.float64)), slab, float(surface.newton_ulps)
 
 
 def _split(m, work):
