@@ -565,3 +565,34 @@ def splat(points, power, group, center, right, up, size_w, size_h, width, height
         image[base + right_step] += top * fc
         image[base + down_step] += bottom * left
         image[base + down_step + right_step] += bottom * fc
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def plane_surface(origin, direction, point, normal, right, up, leaving, t_out, hit_point, mask, front, local, lo, hi):
+    """`Plane.intersect` for rays lo..hi up to its aperture: t = n . (p - o) / (n . d), a
+    hit where |n . d| > 4 eps (not parallel), t beyond the rounding of the start
+    (32 eps x (|o - p|_inf + |p|_inf)) and the ray not leaving the plane (`leaving` > 0;
+    empty: none does). Writes t (0 for a miss), the point `o + t d`, mask, front (n . d <
+    0) and `local [2, m]`, the point's (x, y) in the plane's frame for the aperture."""
+    eps = np.finfo(np.float64).eps
+    scale_p = max(max(abs(point[0]), abs(point[1])), abs(point[2]))
+    leaves = leaving.shape[0] > 0
+    for i in range(lo, hi):
+        ox, oy, oz = origin[i, 0], origin[i, 1], origin[i, 2]
+        dx, dy, dz = direction[i, 0], direction[i, 1], direction[i, 2]
+        den = (normal[0] * dx + normal[1] * dy) + normal[2] * dz
+        num = (normal[0] * (point[0] - ox) + normal[1] * (point[1] - oy)) + normal[2] * (point[2] - oz)
+        t = num / den if den != 0 else np.nan
+        scale = max(max(abs(ox - point[0]), abs(oy - point[1])), abs(oz - point[2])) + scale_p
+        ok = abs(den) > 4 * eps and t > 32.0 * eps * scale
+        if leaves:
+            ok = ok and not leaving[i]
+        t = t if ok else 0.0
+        px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
+        t_out[i] = t
+        hit_point[i, 0], hit_point[i, 1], hit_point[i, 2] = px, py, pz
+        mask[i] = ok
+        front[i] = ok and (dx * normal[0] + dy * normal[1]) + dz * normal[2] < 0
+        rx, ry, rz = px - point[0], py - point[1], pz - point[2]
+        local[0, i] = (rx * right[0] + ry * right[1]) + rz * right[2]
+        local[1, i] = (rx * up[0] + ry * up[1]) + rz * up[2]

@@ -1,6 +1,6 @@
 """Compiled loops (numba, `core._compiled`) for the parts of a trace that need no gradient:
-a lens element's first hit and its run through its surfaces, and the detector's hits and
-its image, each in one loop per ray.
+a lens element's first hit and its run through its surfaces, the detector's hits and its
+image, and a plane's hits (its aperture tested in torch), each in one loop per ray.
 
 `core.elements.Lens` traces its surfaces in order on column tensors, a few dozen
 element-wise torch operations per surface, and `core.detector.Detector` finds its hits and
@@ -225,6 +225,26 @@ def plane_hits(detector, origin, direction):
     _split(m, work)
     return (torch.from_numpy(t), torch.from_numpy(point), torch.from_numpy(mask), torch.from_numpy(front),
             torch.tensor(max(worst), dtype=torch.float64))
+
+
+def plane_surface(plane, origin, direction, leaving=None):
+    """`Plane.intersect` up to the aperture: `(t, point, mask, front, x, y)` tensors, t =
+    0 and point the start for a miss, (x, y) the point in the plane's frame."""
+    m = origin.shape[0]
+    t = np.empty(m)
+    point = np.empty((m, 3))
+    mask = np.empty(m, np.bool_)
+    front = np.empty(m, np.bool_)
+    local = np.empty((2, m))
+    gone = np.zeros(0, np.bool_) if leaving is None else _np(leaving >= 0)
+    o, d = _np(origin), _np(direction)
+    args = [_np(v) for v in (plane.point, plane.normal, plane.right, plane.up)]
+
+    def work(lo, hi):
+        _k.plane_surface(o, d, *args, gone, t, point, mask, front, local, lo, hi)
+    _split(m, work)
+    return (torch.from_numpy(t), torch.from_numpy(point), torch.from_numpy(mask), torch.from_numpy(front),
+            torch.from_numpy(local[0]), torch.from_numpy(local[1]))
 
 
 def splat(detector, points, power, group=None, groups=1):

@@ -19,7 +19,7 @@ from core.scene import Scene, trace
 
 pytestmark = pytest.mark.skipif(not compiled.available(), reason="the compiled loops need numba")
 F64 = torch.float64
-LOOPS = ("front", "onward", "plane_hits", "splat")
+LOOPS = ("front", "onward", "plane_hits", "splat", "plane_surface")
 
 
 @pytest.fixture
@@ -224,6 +224,56 @@ def test_compiled_detector_hits_match_the_closed_form(monkeypatch, calls):
     inside[:200] = False
     np.testing.assert_allclose(got.t.numpy()[inside], t[inside], rtol=1e-13)
     assert float(got.residual) <= 1e-13 * 50
+
+
+@pytest.mark.parametrize("aperture", ["none", "circle", "stop", "annulus", "rectangle", "openings"])
+def test_compiled_plane_hits_equal_the_torch_path_and_the_closed_form(monkeypatch, aperture):
+    """A tilted plane with each kind of aperture: the compiled hits (the plane in one loop,
+    the aperture's test in torch) equal `Plane.intersect`'s torch path, on rays parallel
+    to it, starting on it (and leaving it), and landing in and out of the aperture; and t
+    = n . (p - o) / (n . d) in float64 where they hit."""
+    from core.surfaces import Circular, Openings, Plane, Rectangular
+    shapes = {"none": None, "circle": Circular(6.0), "stop": Circular(6.0, outside=True),
+              "annulus": Circular(6.0, inner=2.0), "rectangle": Rectangular(10.0, 4.0),
+              "openings": Openings([(Circular(2.0), (-4.0, 0.0)), (Rectangular(3.0, 3.0), (4.0, 1.0))], outside=True)}
+    plane = Plane([0.5, -1.0, 20.0], [0.1, 0.2, -1.0], shapes[aperture])
+    g = np.random.default_rng(7)
+    m = 6000
+    o = np.stack((g.uniform(-12, 12, m), g.uniform(-12, 12, m), g.uniform(-5, 5, m)), 1)
+    d = g.normal(size=(m, 3)) * [0.3, 0.3, 1.0] + [0, 0, 1.0]
+    n = plane.normal.numpy()
+    d[:100] -= (d[:100] @ n)[:, None] * n  # parallel
+    o[100:300] = plane.point.numpy() + np.cross(n, g.normal(size=(200, 3)))  # on the plane
+    d[100:200] *= -1  # (half of them away from it)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    rays = Rays(torch.tensor(o), torch.tensor(d))
+    leaving = torch.full((m,), -1, dtype=torch.long)
+    leaving[100:300] = 0  # the starts on it leave it
+    for leave in (None, leaving):
+        ref, got = both(monkeypatch, lambda: plane.intersect(rays, leave))
+        for field in ("mask", "front", "index"):
+            assert torch.equal(getattr(ref, field), getattr(got, field)), field
+        assert torch.equal(torch.isinf(ref.t), torch.isinf(got.t))
+        near = (ref.t < 1e6).unsqueeze(-1) | ~ref.mask.unsqueeze(-1)  # (a parallel ray off by rounding: t ~ 1e15)
+        assert torch.allclose(torch.where(near, ref.point, 0.0), torch.where(near, got.point, 0.0), rtol=0, atol=1e-12)
+        hit = got.mask.numpy() & (got.t.numpy() < 1e6)
+        assert 100 < hit.sum() < m - 500 or aperture == "none"
+        t = ((plane.point.numpy() - o) @ n) / (d @ n)
+        np.testing.assert_allclose(got.t.numpy()[hit], t[hit], rtol=1e-12)
+        assert not hit[:100].any()  # parallel: a miss, or a hit as far as rounding sends it
+        if leave is not None:
+            assert not hit[100:300].any()
+
+
+def test_the_built_in_achromat_scene_traces_the_same_with_the_loops(monkeypatch, calls):
+    """The `achromat` scene (a stop, the lens, a bench, the detector; three wavelengths)
+    with 150,000 rays: the same trace with the loops as without."""
+    from odak_blender.pipeline import _load, resolve_scene
+    scene = _load(resolve_scene("achromat"), 50000)
+    ref, got = both(monkeypatch, lambda: trace(scene, dtype=F64, keep_paths=500))
+    assert calls["front"] and calls["onward"] and calls["plane_hits"] and calls["splat"] and calls["plane_surface"]
+    assert ref.stats["absorbed_rays"] > 0 and ref.stats["detected_rays"] > 0
+    assert_same_trace(ref, got)
 
 
 def test_compiled_splat_keeps_power_and_first_moment(monkeypatch, calls):

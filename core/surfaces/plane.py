@@ -1,7 +1,8 @@
 """A plane, infinite or bounded by an aperture (a window, a stop)."""
 import torch
 
-from .. import _checks, kernels
+from .. import _checks, compiled, kernels
+from ..ray import Hit
 from ..geometry import orthonormal_frame, revolve, rectangle_corners
 from .aperture import Circular, Rectangular
 from .base import Surface, Tessellation, leaving_mask, make_hit
@@ -33,6 +34,8 @@ class Plane(Surface):
         return kernels.dot3(rel, self.right), kernels.dot3(rel, self.up)
 
     def intersect(self, rays, leaving=None):
+        if compiled.wanted(len(rays), rays.origin, rays.direction, self.point, self.normal):
+            return self._compiled_intersect(rays, leaving)
         t, den = kernels.plane_intersect(rays.origin, rays.direction, self.point, self.normal)
         # A start point computed on the plane is off it by the rounding of its coordinates.
         scale = kernels.inf_norm(rays.origin - self.point) + self.point.abs().amax()
@@ -45,6 +48,22 @@ class Plane(Surface):
             mask = mask & self.aperture.contains(*self.local(rays.at(t)))
             t = torch.where(mask, t, torch.zeros_like(t))
         return make_hit(rays, t, mask, self.normal.expand_as(rays.origin))
+
+    def _compiled_intersect(self, rays, leaving):
+        """`intersect` with the plane's part in one compiled loop (`core.compiled`), the
+        aperture's test in torch (any aperture)."""
+        t, point, mask, front, x, y = compiled.plane_surface(self, rays.origin, rays.direction, leaving)
+        if self.aperture is not None:
+            inside = self.aperture.contains(x, y)
+            if not kernels.allof(inside | ~mask):  # (those outside: misses, t = 0 and the start as point)
+                mask = mask & inside
+                t = torch.where(mask, t, 0.0)
+                point = torch.where(mask.unsqueeze(-1), point, rays.origin)
+                front = front & mask
+        normal = self.normal.expand_as(rays.origin)
+        if kernels.allof(mask):
+            return Hit(t, point, normal, mask, front, torch.zeros_like(mask, dtype=torch.long))
+        return Hit(torch.where(mask, t, float("inf")), point, normal, mask, front, torch.where(mask, 0, -1))
 
     def residual(self, points, index=None):
         return kernels.dot3(points - self.point, self.normal).abs()
