@@ -290,12 +290,15 @@ def main():
             finally:
                 torch.set_num_threads(threads)
 
-        def forward_torch_only():
-            compiled.ENABLED = False
-            try:
-                forward(torch.float64)()
-            finally:
-                compiled.ENABLED = True
+        def without_loops(run):
+            """`run` with the compiled loops off (`core.compiled.ENABLED = False`)."""
+            def off():
+                compiled.ENABLED = False
+                try:
+                    run()
+                finally:
+                    compiled.ENABLED = True
+            return off
 
         # An aspheric doublet (the lens of tests/test_compiled.py): what the loops gain where
         # each aspheric face's hit is a Newton iteration.
@@ -307,15 +310,9 @@ def main():
         scaled[:, :2] *= ASPHERE["diameter"] / DIAMETER
         asphere_rays = make_rays(scaled, torch.float64)
 
-        def forward_asphere(on):
-            def run():
-                compiled.ENABLED = on
-                try:
-                    with torch.no_grad():
-                        trace(asphere_scene, asphere_rays, dtype=torch.float64, chunk=args.chunk)
-                finally:
-                    compiled.ENABLED = True
-            return run
+        def forward_asphere():
+            with torch.no_grad():
+                trace(asphere_scene, asphere_rays, dtype=torch.float64, chunk=args.chunk)
 
         def forward_backward(dtype):
             def run():
@@ -332,9 +329,9 @@ def main():
             "project float32 forward": forward(torch.float32),
             "project float64 forward, 1 thread": forward_one_thread,
             "project float64 forward, all rays in one chunk": forward(torch.float64, max(args.rays, 1)),
-            "project float64 forward, torch only (core.compiled off)": forward_torch_only,
-            "project float64 forward, aspheric doublet": forward_asphere(True),
-            "project float64 forward, aspheric doublet, torch only": forward_asphere(False),
+            "project float64 forward, torch only (core.compiled off)": without_loops(forward(torch.float64)),
+            "project float64 forward, aspheric doublet": forward_asphere,
+            "project float64 forward, aspheric doublet, torch only": without_loops(forward_asphere),
             "project float64 forward + backward": forward_backward(torch.float64),
             "project float32 forward + backward": forward_backward(torch.float32),
         }

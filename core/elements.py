@@ -770,12 +770,11 @@ class Lens(Element):
             index = torch.stack([tracer.n_table[medium].index_select(0, wl) for medium in self.media])
         else:
             index = torch.stack([tracer.n_scalar(medium) for medium in self.media]).reshape(-1, 1)
-        R = self.diameter / 2
         again_from = []
         for s in self.lens_surfaces:
             c, k = float(s.curvature), float(s.conic)
             # (a sphere: `_chords_leave_cap` per ray; a conic: always checked)
-            again_from.append(R * c + 1e-6 if c > 0 and k == 0 else math.inf)
+            again_from.append(self._chord_bound(c) if c > 0 and k == 0 else math.inf)
         keep = tracer.keeps_paths
         out = compiled.onward(self, point, direction, normal, index, per_ray, again_from, self.vertex_z, keep)
         tracer.count("tir", out["tir"])
@@ -791,9 +790,8 @@ class Lens(Element):
                     end = out["hits"][j]
                     tracer.draw(rows.index_select(0, moved), start.index_select(0, moved), end.index_select(0, moved))
                     start = end
-        media = torch.tensor(self.media)
-        bounce.set(rows, origin=out["origin"], direction=out["direction"], medium=media.index_select(0, out["gap"]),
-                   leaving=out["leave"])
+        medium = self._media_tensor.index_select(0, out["gap"])  # (`prepare`'s media ids)
+        bounce.set(rows, origin=out["origin"], direction=out["direction"], medium=medium, leaving=out["leave"])
         bounce.skip(rows, out["clear"])
         tracer.note_residual(out["residual"])
 
@@ -807,7 +805,12 @@ class Lens(Element):
         margin of 1e-6 for rounding)."""
         if cos_t is None or cos_t.numel() == 0:
             return cos_t is not None
-        return float(cos_t.detach().min()) > (self.diameter / 2) * c + 1e-6
+        return float(cos_t.detach().min()) > self._chord_bound(c)
+
+    def _chord_bound(self, c):
+        """The cos(theta) above which a chord leaving a sphere of curvature c > 0 leaves
+        the cap of the aperture (`_chords_leave_cap`)."""
+        return (self.diameter / 2) * c + 1e-6
 
     def _write(self, bounce, rows, first, x, y, z, L, M, Nz, medium, leaving):
         """The state of `rows` after the lens: local columns to world points and directions."""

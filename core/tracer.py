@@ -1154,9 +1154,10 @@ class _Threads:
         self.auto = threads == "auto" and self.n > 1 and chunk >= self.PARALLEL
         self.fixed = threads if isinstance(threads, int) else None
         self.chosen = self.fixed or self.n
-        self.column = torch.ones(chunk, dtype=dtype) if self.auto and probe is None else None
-        self.probe = probe or self._time
         self.trials, self.clock, self.per_ray, self.started = trials and self.auto, clock, {}, None
+        # (the probe's column: only where the probe runs, without trials)
+        self.column = torch.ones(chunk, dtype=dtype) if self.auto and not self.trials and probe is None else None
+        self.probe = probe or self._time
         self.trying = None  # in a trial: the settings still to time after the current one
         if self.fixed:
             torch.set_num_threads(self.fixed)
