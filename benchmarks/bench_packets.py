@@ -12,7 +12,8 @@ packet ray by ray; the table gives together / ray by ray (< 1: together is faste
 best of `--rounds`, for the icosphere (327,680 triangles) and the seed's render scene
 (3,201 triangles, the rays scaled to its size). Then the sort: bench_mitsuba.py's scattered
 rays on icospheres of 5,120 to 327,680 faces, traced as they come and in `_morton_order`,
-with the order's own cost.
+with the order's own cost, and the same rays sorted on their start point instead of their
+entry into the mesh's box (the key `_morton_order` used before; the sort's cost left out).
 """
 import argparse
 import math
@@ -65,6 +66,20 @@ def best(fn, rounds):
     return min(times)
 
 
+def start_order(o, d):
+    """The rays in the order of a 24-bit Morton code of their start point (in the rays'
+    box) and unit direction, 4 bits per coordinate (numpy)."""
+    lo, hi = o.min(0), o.max(0)
+    cells = [np.clip(((o - lo) / np.where(hi > lo, hi - lo, 1) * 16).astype(np.int64), 0, 15),
+             np.clip(((d / np.linalg.norm(d, axis=1, keepdims=True) + 1) * 8).astype(np.int64), 0, 15)]
+    key = np.zeros(len(o), np.int64)
+    for bit in range(3, -1, -1):
+        for c in cells:
+            for j in range(3):
+                key = (key << 1) | ((c[:, j] >> bit) & 1)
+    return np.argsort(key, kind="stable").astype(np.int32)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rays", type=int, default=1 << 18)
@@ -78,7 +93,7 @@ def main():
     meshes = {"icosphere": Mesh(v, f), "render scene": Mesh(tri.float())}
     angles = (0.0, 0.01, 0.03, 0.05, 0.1, 0.3)
     spreads = (0.0, 0.01, 0.05, 0.2)
-    none = np.empty(0, np.int64)
+    none = np.empty(0, np.int32)
     for name, mesh in meshes.items():
         scene = mesh.embree().packets
         lo, hi = mesh.bounds()
@@ -101,9 +116,9 @@ def main():
             print(f"| {angle:g} | " + " | ".join(cells) + " |", flush=True)
         packets.TOGETHER = None
     print("\nScattered rays (bench_mitsuba.py's), ray by ray, as they come and sorted (`_morton_order`, its time included):")
-    print("\n| faces | rays | as they come | sorted | sorted / as they come |")
-    print("|---|---|---|---|---|")
-    none = np.empty(0, np.int64)
+    print("\n| faces | rays | as they come | sorted | sorted / as they come | sorted on the start point / as they come |")
+    print("|---|---|---|---|---|---|")
+    none = np.empty(0, np.int32)
     for level in (4, 5, 6, 7):
         v, f = icosphere(level, dtype=torch.float32)
         scene = Mesh(v, f).embree().packets
@@ -115,11 +130,13 @@ def main():
             d = d / np.linalg.norm(d, axis=1, keepdims=True)
             prim = np.empty(n, np.int64)
             plain = best(lambda: scene.query(o, d, none, scene.limits(0), prim), args.rounds)
-            sort = best(lambda: packets.compiled()._morton_order(o, d), args.rounds)
-            order = packets.compiled()._morton_order(o, d)
+            sort = best(lambda: packets.compiled()._morton_order(o, d, scene.box), args.rounds)
+            order = packets.compiled()._morton_order(o, d, scene.box)
             ordered = best(lambda: scene.query(o, d, order, scene.limits(0), prim), args.rounds)
+            by_start = start_order(o, d)
+            started = best(lambda: scene.query(o, d, by_start, scene.limits(0), prim), args.rounds)
             print(f"| {len(f):,} | {n:,} | {plain * 1e3:.1f} ms | {(ordered + sort) * 1e3:.1f} ms | "
-                  f"{(ordered + sort) / plain:.2f}x |", flush=True)
+                  f"{(ordered + sort) / plain:.2f}x | {started / plain:.2f}x |", flush=True)
     print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
 
 

@@ -76,7 +76,7 @@ def test_packet_query_matches_embreex_one_ray_query(monkeypatch):
     for together in (False, True):
         prim, t = np.empty(len(o), np.int64), np.empty(len(o), np.float32)
         force(monkeypatch, together)
-        index.packets.query(o.numpy(), d.numpy(), np.empty(0, np.int64), index.packets.limits(), prim, t)
+        index.packets.query(o.numpy(), d.numpy(), np.empty(0, np.int32), index.packets.limits(), prim, t)
         assert np.array_equal(prim >= 0, ref_prim >= 0)
         same = prim == ref_prim
         assert same.mean() >= 0.9999
@@ -183,6 +183,53 @@ def test_camera_rays_through_a_grid_s_edges_and_vertices_all_hit(together, monke
         assert bool(hit.mask.all()), f"{int((~hit.mask).sum())} rays passed through"
         tol = 1e-5 if dtype == torch.float32 else 1e-12
         assert float((hit.point.double() - targets).abs().max()) < tol
+
+
+def grid_and_edge_rays(n=24):
+    """A flat grid of 2 n^2 triangles and rays from one eye aimed exactly at its inner
+    vertices and edge midpoints (most of which Embree's float32 query, moved sideways,
+    answers with a face the ray just misses: status 2)."""
+    u = torch.linspace(-1, 1, n + 1, dtype=torch.float64)
+    y, x = torch.meshgrid(u, u, indexing="ij")
+    v = torch.stack((x, y, torch.zeros_like(x)), -1).reshape(-1, 3)
+    k = torch.arange(n * (n + 1)).reshape(n, n + 1)[:, :n].reshape(-1)
+    f = torch.cat((torch.stack((k, k + 1, k + n + 2), 1), torch.stack((k, k + n + 2, k + n + 1), 1)))
+    inner = v[(v[:, :2].abs() < 0.999).all(1)]
+    mids = (inner[:-1] + inner[1:]) / 2
+    targets = torch.cat((inner, mids[(mids[:, :2].abs() < 0.999).all(1)]))
+    eye = torch.tensor([0.013, -0.021, -3.0], dtype=torch.float64)
+    d = targets - eye
+    return v, f, eye.expand_as(d).contiguous(), d / d.norm(dim=1, keepdim=True), targets
+
+
+@pytest.mark.parametrize("soup", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_compiled_ring_settle_gives_the_torch_settle_s_record(dtype, soup, monkeypatch):
+    """The rays whose Embree face the kernel rejects as just missed (status 2) are
+    settled by the compiled ring search (`Mesh._settle_side`): the same faces, distances,
+    normals and sides, bit for bit, as the torch settle gives them, and the same points
+    to the last bit (torch's o + t d may round once, with a fused multiply-add), on a
+    shared-vertex grid and on the same grid as a soup (the ring found by position). Each
+    ray hits, at its aimed point."""
+    from core.surfaces import mesh as mesh_module
+    v, f, o, d, targets = grid_and_edge_rays()
+    if soup:
+        v, f = v[f].reshape(-1, 3), torch.arange(3 * len(f)).reshape(-1, 3)
+    mesh = Mesh(v.to(dtype), f)
+    rays = Rays(o.to(dtype), d.to(dtype))
+    with torch.no_grad():
+        _, status = mesh_module._fused_forward(mesh, mesh.embree(), rays.origin, rays.direction, mesh.vertices)
+        compiled = mesh.intersect(rays)
+        monkeypatch.setattr(Mesh, "_settle_side", lambda self, origin, direction, vertices, hit, rows: rows)
+        by_torch = mesh.intersect(rays)
+    assert int((status == 2).sum()) > 100  # the case under test happens
+    for name in ("t", "normal", "mask", "front", "index"):
+        assert torch.equal(getattr(compiled, name), getattr(by_torch, name)), name
+    ulp = torch.finfo(dtype).eps * (1 + compiled.point.abs())
+    assert bool(((compiled.point - by_torch.point).abs() <= ulp).all())
+    assert bool(compiled.mask.all())
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    assert float((compiled.point.double() - targets).abs().max()) < tol
 
 
 def torch_reference(v, f, o, d, weights):

@@ -8,6 +8,9 @@ from numba import types as _nt
 from .packets import WIDTH, _FLAGS, _GEOM, _ID, _INVALID, _MASK, _PRIM, _TFAR, _WORDS
 
 _P = _nt.uintp
+# `_fused` queries this many rays, then computes their hit records (a multiple of WIDTH;
+# a constant of this file, so that numba's cache of the loops follows it)
+FUSED_CHUNK = 4096
 # Resolved by name in the library that packets._load loaded for LLVM.
 _rtc_intersect16 = _nt.ExternalFunction("rtcIntersect16", _nt.void(_P, _P, _P, _P))
 
@@ -129,36 +132,29 @@ def _fused(scene, origin, direction, order, faces, vertices, corners, ulps, marg
         origin, direction = _gather(origin, order), _gather(direction, order)
     m = origin.shape[0]
     reach_k = margin / (1.0 - margin)
-    for lo in range(0, m, WIDTH):
-        n = min(WIDTH, m - lo)
-        coherent = _load_packet(ray, iray, valid, origin, direction, lo, n, jitter, scale, limits)
-        _rtc_intersect16(valid.ctypes.data, scene, ray.ctypes.data, args.ctypes.data if coherent else 0)
-        for k in range(n):
-            j = lo + k
+    found = np.empty(min(m, FUSED_CHUNK), np.int64)
+    # Embree's queries for a run of rays, then the second phase over the run: done
+    # packet by packet, the face rows read between Embree's calls pushed its hierarchy
+    # out of cache (1.3 times the time on 1,000,000 rays and 327,680 faces)
+    for start in range(0, m, FUSED_CHUNK):
+        stop = min(m, start + FUSED_CHUNK)
+        for lo in range(start, stop, WIDTH):
+            n = min(WIDTH, stop - lo)
+            coherent = _load_packet(ray, iray, valid, origin, direction, lo, n, jitter, scale, limits)
+            _rtc_intersect16(valid.ctypes.data, scene, ray.ctypes.data, args.ctypes.data if coherent else 0)
+            for k in range(n):
+                found[lo - start + k] = iray[_PRIM * WIDTH + k] if iray[_GEOM * WIDTH + k] != _INVALID else -1
+        for j in range(start, stop):
             r = order[j] if sorted_ else j
             ox, oy, oz = origin[j, 0], origin[j, 1], origin[j, 2]
             dx, dy, dz = direction[j, 0], direction[j, 1], direction[j, 2]
-            if iray[_GEOM * WIDTH + k] == _INVALID:
-                index[r] = -1
-                t[r] = np.inf
-                point[r, 0], point[r, 1], point[r, 2] = ox, oy, oz
-                normal[r, 0], normal[r, 1], normal[r, 2] = 0.0, 0.0, 0.0
-                mask[r] = False
-                front[r] = False
+            f = found[j - start]
+            if f < 0:
+                _put_miss(r, ox, oy, oz, index, t, point, normal, mask, front)
                 status[r] = 0
                 continue
-            f = iray[_PRIM * WIDTH + k]
             row = faces[f]
-            index[r] = f
-            den = row[3] * dx + row[4] * dy + row[5] * dz
-            num = row[3] * (row[0] - ox) + row[4] * (row[1] - oy) + row[5] * (row[2] - oz)
-            tt = num / den if den != 0 else den  # 0 in the rays' dtype (the kernel decides)
-            px, py, pz = ox + tt * dx, oy + tt * dy, oz + tt * dz
-            t[r] = tt
-            point[r, 0], point[r, 1], point[r, 2] = px, py, pz
-            normal[r, 0], normal[r, 1], normal[r, 2] = row[12], row[13], row[14]
-            front[r] = den < 0
-            mask[r] = True
+            tt, px, py, pz = _put_hit(r, f, ox, oy, oz, dx, dy, dz, row, index, t, point, normal, mask, front)
             wx, wy, wz = px - row[0], py - row[1], pz - row[2]
             u = wx * row[6] + wy * row[7] + wz * row[8]
             v = wx * row[9] + wy * row[10] + wz * row[11]
@@ -171,6 +167,81 @@ def _fused(scene, origin, direction, order, faces, vertices, corners, ulps, marg
             hit, near = _woop(ox, oy, oz, dx, dy, dz, vertices, corners[f, 0], corners[f, 1], corners[f, 2], ulps)
             mask[r] = hit
             status[r] = 0 if hit else 1 if near else 2
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _put_hit(r, f, ox, oy, oz, dx, dy, dz, row, index, t, point, normal, mask, front):
+    """Row r of the hit record for face f (its `face_rows` row): t to its plane, the
+    point, the unit normal, the side, as `triangles.second_phase` computes them; the
+    kernel's verdict is the caller's (mask True here). Returns (t, point)."""
+    index[r] = f
+    den = row[3] * dx + row[4] * dy + row[5] * dz
+    num = row[3] * (row[0] - ox) + row[4] * (row[1] - oy) + row[5] * (row[2] - oz)
+    tt = num / den if den != 0 else den  # 0 in the rays' dtype (the kernel decides)
+    px, py, pz = ox + tt * dx, oy + tt * dy, oz + tt * dz
+    t[r] = tt
+    point[r, 0], point[r, 1], point[r, 2] = px, py, pz
+    normal[r, 0], normal[r, 1], normal[r, 2] = row[12], row[13], row[14]
+    front[r] = den < 0
+    mask[r] = True
+    return tt, px, py, pz
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _put_miss(r, ox, oy, oz, index, t, point, normal, mask, front):
+    """Row r of the hit record for a miss: t = inf, the point at the start, normal 0."""
+    index[r] = -1
+    t[r] = np.inf
+    point[r, 0], point[r, 1], point[r, 2] = ox, oy, oz
+    normal[r, 0], normal[r, 1], normal[r, 2] = 0.0, 0.0, 0.0
+    mask[r] = False
+    front[r] = False
+
+
+@numba.njit(nogil=True, cache=True)
+def _put_rows(rows, found, origin, direction, faces, index, t, point, normal, mask, front):
+    """The hit record's `rows` rewritten for their faces `found` (-1: a miss)."""
+    for i in range(rows.shape[0]):
+        r, f = rows[i], found[i]
+        ox, oy, oz = origin[r, 0], origin[r, 1], origin[r, 2]
+        if f < 0:
+            _put_miss(r, ox, oy, oz, index, t, point, normal, mask, front)
+        else:
+            _put_hit(r, f, ox, oy, oz, direction[r, 0], direction[r, 1], direction[r, 2], faces[f], index, t, point,
+                     normal, mask, front)
+
+
+@numba.njit(nogil=True, cache=True)
+def _settle_side(rows, origin, direction, vertices, corners, ulps, welded, offsets, around, faces,
+                 index, t, point, normal, mask, front):
+    """`embree.settle`'s ring search for the `rows` that `_fused` gave status 2 (the ray
+    passes just outside Embree's face): the kernel's nearest face among those sharing a
+    vertex, by position (`welded` faces; `offsets`, `around`: `Mesh.rings`), with that
+    face, ties to the lowest index, as `_nearest_of`; the record rewritten there, as
+    `second_phase` writes it. Returns the rows where no face of the ring is hit (left
+    for the exact search)."""
+    left = np.empty(rows.shape[0], np.int64)
+    count = 0
+    for i in range(rows.shape[0]):
+        r = rows[i]
+        ox, oy, oz = origin[r, 0], origin[r, 1], origin[r, 2]
+        dx, dy, dz = direction[r, 0], direction[r, 1], direction[r, 2]
+        was = index[r]
+        best, near_t = -1, np.inf
+        for c in range(3):
+            w = welded[was, c]
+            for s in range(offsets[w], offsets[w + 1]):
+                f = around[s]
+                hit, _, tt = _woop_t(ox, oy, oz, dx, dy, dz, vertices, corners[f, 0], corners[f, 1], corners[f, 2],
+                                     ulps)
+                if hit and (tt < near_t or (tt == near_t and f < best)):
+                    near_t, best = tt, f
+        if best < 0:
+            left[count] = r
+            count += 1
+            continue
+        _put_hit(r, best, ox, oy, oz, dx, dy, dz, faces[best], index, t, point, normal, mask, front)
+    return left[:count]
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
@@ -290,56 +361,77 @@ def _coherent_share(origin, direction, limits, samples):
     return hits / max(seen, 1)
 
 
+@numba.njit(nogil=True, cache=True, inline="always")
+def _slab(o, d, lo, hi, near, far):
+    """A ray's entry and exit distances (`near`, `far`) narrowed by the slab lo..hi of
+    one axis (start o, direction d on it)."""
+    if d != 0:
+        inv = 1.0 / d
+        a, b = (lo - o) * inv, (hi - o) * inv
+        return max(near, min(a, b)), min(far, max(a, b))
+    return (near, far) if lo <= o <= hi else (near, -1.0)
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _cell(x):
+    """x (a coordinate scaled to 0..16) as a cell 0..15; NaN: 0."""
+    return int(min(max(x, 0.0), 15.0)) if x == x else 0
+
+
 @numba.njit(nogil=True, cache=True)
-def _morton_order(origin, direction):
-    """Rays in the order of a 24-bit Morton code of their start point (in the rays'
-    bounding box) and unit direction, 4 bits per coordinate, by a two-pass radix sort:
-    rays that are near in both are then traced one after the other."""
+def _morton_order(origin, direction, box):
+    """Rays in the order of a 24-bit Morton code of where they enter the mesh's box
+    (`box` = lo x, y, z, hi x, y, z; a ray that starts inside it: its start point; one
+    that misses it: its start point clamped to it) and of their unit direction, 4 bits
+    per coordinate, by a two-pass radix sort: rays that enter the mesh near each other
+    going the same way meet the same nodes of Embree's hierarchy one after the other.
+    (Keyed on the start point instead, rays from all around a mesh took 1.4 times as
+    long: benchmarks/bench_packets.py.)"""
     m = origin.shape[0]
-    lo = np.full(3, np.inf)
-    hi = np.full(3, -np.inf)
-    for r in range(m):
-        for j in range(3):
-            x = origin[r, j]
-            if np.isfinite(x):
-                lo[j] = min(lo[j], x)
-                hi[j] = max(hi[j], x)
-    scale = np.empty(3)
+    lo, hi, scale = np.empty(3), np.empty(3), np.empty(3)
     for j in range(3):
+        lo[j], hi[j] = box[j], box[3 + j]
         scale[j] = 15.999 / (hi[j] - lo[j]) if hi[j] > lo[j] else 0.0
     # spread[c]: the 4 bits of c at every sixth bit, so that six of them interleave
     spread = np.zeros(16, np.int64)
     for c in range(16):
         for b in range(4):
             spread[c] |= ((c >> b) & 1) << (6 * b)
-    keys = np.empty(m, np.int64)
+    keys = np.empty(m, np.uint32)
     for r in range(m):
-        dl = np.sqrt(direction[r, 0] ** 2 + direction[r, 1] ** 2 + direction[r, 2] ** 2)
+        ox, oy, oz = origin[r, 0], origin[r, 1], origin[r, 2]
+        dx, dy, dz = direction[r, 0], direction[r, 1], direction[r, 2]
+        dl = np.sqrt(dx * dx + dy * dy + dz * dz)
         inv = 7.9995 / dl if dl > 0 else 0.0
-        key = 0
-        for j in range(3):
-            x = (origin[r, j] - lo[j]) * scale[j]
-            y = direction[r, j] * inv + 7.9995
-            key |= spread[int(x) if x >= 0 and x < 16 else 0] << (5 - j)
-            key |= spread[int(y) if y >= 0 and y < 16 else 0] << (2 - j)
-        keys[r] = key
-    order = np.arange(m)
-    return _radix(keys, order)
+        # the slabs' entry and exit (NaN from 0 * inf is dropped by min and max)
+        near, far = _slab(ox, dx, lo[0], hi[0], 0.0, np.inf)
+        near, far = _slab(oy, dy, lo[1], hi[1], near, far)
+        near, far = _slab(oz, dz, lo[2], hi[2], near, far)
+        step = near if near <= far and near < np.inf else 0.0
+        keys[r] = (spread[_cell((ox + step * dx - lo[0]) * scale[0])] << 5
+                   | spread[_cell((oy + step * dy - lo[1]) * scale[1])] << 4
+                   | spread[_cell((oz + step * dz - lo[2]) * scale[2])] << 3
+                   | spread[_cell(dx * inv + 7.9995)] << 2
+                   | spread[_cell(dy * inv + 7.9995)] << 1
+                   | spread[_cell(dz * inv + 7.9995)])
+    return _radix(keys, np.arange(m, dtype=np.int32))
 
 
 @numba.njit(nogil=True, cache=True)
 def _radix(keys, order):
-    """`order` sorted by `keys` (24 bits), stable: two passes of 12 bits."""
+    """`order` sorted by `keys` (24 bits, uint32; both arrays are used as scratch),
+    stable: three passes of 8 bits (256 buckets: their write positions stay in cache;
+    32-bit words: half the traffic of 64-bit ones, 2.4 times faster on 1,000,000 rays)."""
     m = keys.shape[0]
     k2, o2 = np.empty_like(keys), np.empty_like(order)
-    for shift in (0, 12):
-        count = np.zeros(4097, np.int64)
+    for shift in (0, 8, 16):
+        count = np.zeros(257, np.int64)
         for r in range(m):
-            count[((keys[r] >> shift) & 4095) + 1] += 1
-        for b in range(4096):
+            count[((keys[r] >> shift) & 255) + 1] += 1
+        for b in range(256):
             count[b + 1] += count[b]
         for r in range(m):
-            bucket = (keys[r] >> shift) & 4095
+            bucket = (keys[r] >> shift) & 255
             at = count[bucket]
             k2[at], o2[at] = keys[r], order[r]
             count[bucket] = at + 1

@@ -200,7 +200,7 @@ class EmbreeIndex:
         thread: in the packets' order where they sort the rays (each share a run of that
         order, on all the arrays), else a contiguous slice `rows` of the arrays."""
         order, limits = self.packets.plan(o, d)
-        none = np.empty(0, np.int64)
+        none = np.empty(0, np.int32)
 
         def share(lo, hi):
             if order is None:

@@ -149,6 +149,8 @@ class PacketScene:
         self.faces = len(faces)
         finite = vertices[np.isfinite(vertices).all(1)]
         self.extent = float((finite.max(0) - finite.min(0)).max()) if len(finite) else 0.0
+        # the box `_morton_order` keys the rays on (lo, then hi)
+        self.box = np.concatenate((finite.min(0), finite.max(0))).astype(np.float64) if len(finite) else np.zeros(6)
 
     def __del__(self):
         if _lib and getattr(self, "scene", None):
@@ -161,15 +163,15 @@ class PacketScene:
         256 packets (at least 90 %, at most 10 % or between coherent). `order` is None (as
         they come), or, for at least `SORT_BELOW` rays on a mesh of at least `SORT_FACES`
         faces, of which at most half of the sample's packets are coherent, `_morton_order`
-        (rays near in start point and direction together), which keeps the hierarchy's
-        nodes in cache: 0.83x to 0.89x the time on 327,680 faces, sort included."""
+        (rays that enter the mesh's box near each other, going the same way,
+        together), which keeps the hierarchy's nodes in cache."""
         share = _k._coherent_share(origin, direction, self.limits(2), 256) if origin.shape[0] else 0.0
         mode = 1 if share >= 0.9 else 0 if share <= 0.1 else 2
         if TOGETHER is not None:
             mode = int(TOGETHER)
         order = None
-        if origin.shape[0] >= SORT_BELOW and self.faces >= SORT_FACES and share <= 0.5:
-            order = _k._morton_order(origin, direction)
+        if SORT_BELOW <= origin.shape[0] < 1 << 31 and self.faces >= SORT_FACES and share <= 0.5:  # (int32 order)
+            order = _k._morton_order(origin, direction, self.box)
             mode = 2 if TOGETHER is None else mode  # neighbours now, which may be coherent
         return order, self.limits(mode)
 

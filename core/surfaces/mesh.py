@@ -39,6 +39,7 @@ import torch
 from .. import _checks, kernels
 from ..accel.bvh import TorchBVH, brute_force_search
 from ..accel.embree import EmbreeIndex, embree_available, settle
+from ..accel import packets
 from ..accel.packets import face_rows
 from ..ray import Hit, Rays
 from .base import Surface, Tessellation
@@ -290,15 +291,47 @@ class Mesh(Surface):
         same compiled pass (`core.accel.packets`; with gradients through `_FusedHit`); the
         rays whose face the kernel rejects are settled as in `_intersect`."""
         origin, direction = rays.origin, rays.direction
-        if torch.is_grad_enabled() and (origin.requires_grad or direction.requires_grad or vertices.requires_grad):
+        graded = torch.is_grad_enabled() and (origin.requires_grad or direction.requires_grad or vertices.requires_grad)
+        if graded:
             *fields, status = _FusedHit.apply(origin, direction, vertices, self, index)
             hit = Hit(*fields)
         else:
             hit, status = _fused_forward(self, index, origin.detach(), direction.detach(), vertices.detach(), out)
         # (numpy, on one thread: a torch op this long would wake its OpenMP workers, whose
         # spinning then takes the cores from the next query's threads)
-        rows = torch.from_numpy(np.flatnonzero(status.numpy()))
+        flags = status.numpy()
+        rows = np.flatnonzero(flags != 0)  # (a bool array's is 15 times faster than int8's)
+        if rows.size and not graded:
+            # the rays just outside their face, by the ring search compiled (the record
+            # mended in place); those it leaves, and the rays near their start, as below
+            side = rows[flags[rows] == 2]
+            left = self._settle_side(origin.detach(), direction.detach(), vertices.detach(), hit, side)
+            rows = np.sort(np.concatenate((rows[flags[rows] == 1], left)))
+        rows = torch.from_numpy(rows)
         return self._settle(hit, rays, vertices, rows, status[rows] == 1, packed=True) if rows.numel() else hit
+
+    def _settle_side(self, origin, direction, vertices, hit, rows):
+        """`embree.settle` for `rows` of the record `hit` (no gradients) whose ray passes
+        just outside its Embree face, compiled: the ring search
+        (`_compiled._settle_side`), then for the rows it leaves the exact search where
+        `embree._exact_search` makes it by bounding spheres; the record is mended in
+        place. The rows left for the BVH's search come back."""
+        if not rows.size:
+            return rows
+        k = packets.compiled()
+        offsets, around = self.rings()
+        table = self._cached(("rows", vertices.dtype), lambda: face_rows(*self.face_table(vertices.dtype))).numpy()
+        o, d, v = origin.contiguous().numpy(), direction.contiguous().numpy(), vertices.contiguous().numpy()
+        record = [getattr(hit, n).numpy() for n in ("index", "t", "point", "normal", "mask", "front")]
+        ulps = packets._ulps(vertices)
+        left = k._settle_side(rows, o, d, v, self.faces.numpy(), ulps, self.welded_faces().numpy(), offsets.numpy(),
+                              around.numpy(), table, *record)
+        if left.size and (left.size * len(self) <= (1 << 24) or len(self) <= 64):
+            centre, radius = self.bounding_spheres(vertices.dtype)
+            found = k._nearest_all(o[left], d[left], v, self.faces.numpy(), ulps, centre.numpy(), radius.numpy())
+            k._put_rows(left, found, o, d, table, *record)
+            return left[:0]
+        return left
 
 
 def _fused_forward(mesh, index, origin, direction, vertices, out=None):
