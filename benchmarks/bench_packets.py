@@ -1,7 +1,7 @@
 """When to trace Embree's packets together (core.accel.packets, COHERENT_ANGLE and
 COHERENT_SPREAD), and what sorting scattered rays gains.
 
-    python benchmarks/bench_packets.py [--rays 262144] [--rounds 3]
+    python benchmarks/bench_packets.py [--rays 262144] [--rounds 3] [--sort-only]
 
 Pinned to one CPU, one thread. Rays come in packets of 16: a first ray as in
 bench_mitsuba.py (from a sphere of radius 3 around the mesh, aimed within 0.8 of its
@@ -84,6 +84,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rays", type=int, default=1 << 18)
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--sort-only", action="store_true", help="only the table of sorted rays")
     args = parser.parse_args()
     if not packets.available():
         sys.exit("Embree packets need numba and embreex")
@@ -94,7 +95,7 @@ def main():
     angles = (0.0, 0.01, 0.03, 0.05, 0.1, 0.3)
     spreads = (0.0, 0.01, 0.05, 0.2)
     none = np.empty(0, np.int32)
-    for name, mesh in meshes.items():
+    for name, mesh in ({} if args.sort_only else meshes).items():
         scene = mesh.embree().packets
         lo, hi = mesh.bounds()
         centre, radius = ((lo + hi) / 2).double(), float((hi - lo).max()) / 2

@@ -135,7 +135,7 @@ def _fused(scene, origin, direction, order, faces, vertices, corners, ulps, marg
     found = np.empty(min(m, FUSED_CHUNK), np.int64)
     # Embree's queries for a run of rays, then the second phase over the run: done
     # packet by packet, the face rows read between Embree's calls pushed its hierarchy
-    # out of cache (1.3 times the time on 1,000,000 rays and 327,680 faces)
+    # out of cache (1.15 times the time on 1,000,000 sorted rays and 327,680 faces)
     for start in range(0, m, FUSED_CHUNK):
         stop = min(m, start + FUSED_CHUNK)
         for lo in range(start, stop, WIDTH):
@@ -383,10 +383,11 @@ def _morton_order(origin, direction, box):
     """Rays in the order of a 24-bit Morton code of where they enter the mesh's box
     (`box` = lo x, y, z, hi x, y, z; a ray that starts inside it: its start point; one
     that misses it: its start point clamped to it) and of their unit direction, 4 bits
-    per coordinate, by a two-pass radix sort: rays that enter the mesh near each other
-    going the same way meet the same nodes of Embree's hierarchy one after the other.
-    (Keyed on the start point instead, rays from all around a mesh took 1.4 times as
-    long: benchmarks/bench_packets.py.)"""
+    per coordinate, by a radix sort: rays that enter the mesh near each other going
+    the same way meet the same nodes of Embree's hierarchy one after the other. (On
+    327,680 faces, 1,048,576 rays from all around: 0.63x the time as they come, the
+    sort included, against 0.75x keyed on the start point, its sort left out:
+    `python benchmarks/bench_packets.py --sort-only`.)"""
     m = origin.shape[0]
     lo, hi, scale = np.empty(3), np.empty(3), np.empty(3)
     for j in range(3):
@@ -421,7 +422,7 @@ def _morton_order(origin, direction, box):
 def _radix(keys, order):
     """`order` sorted by `keys` (24 bits, uint32; both arrays are used as scratch),
     stable: three passes of 8 bits (256 buckets: their write positions stay in cache;
-    32-bit words: half the traffic of 64-bit ones, 2.4 times faster on 1,000,000 rays)."""
+    32-bit words: half the traffic of 64-bit ones, 2.3 times faster on 1,000,000 rays)."""
     m = keys.shape[0]
     k2, o2 = np.empty_like(keys), np.empty_like(order)
     for shift in (0, 8, 16):
