@@ -123,10 +123,27 @@ def test_plan_sorts_scattered_rays_and_keeps_a_camera_s(monkeypatch):
     order, limits = scene.plan(o.numpy(), d.numpy())
     assert order is not None and np.array_equal(np.sort(order), np.arange(len(o)))
     assert limits[4] == 2
-    # Neighbours in that order are near in start point and direction.
+    # Neighbours in that order are near in where they enter the mesh's box (the slab
+    # entry, in float64 here) and in direction.
     jump = lambda x: float(np.abs(np.diff(x, axis=0)).sum(1).mean())
-    assert jump(o.numpy()[order]) < 0.2 * jump(o.numpy())
+    lo, hi = scene.box[:3], scene.box[3:]
+    o64, d64 = o.numpy().astype(np.float64), d.numpy().astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a, b = (lo - o64) / d64, (hi - o64) / d64
+    near = np.nanmax(np.minimum(a, b), 1).clip(min=0)
+    enters = near <= np.nanmin(np.maximum(a, b), 1)
+    entry = o64 + near[:, None] * d64
+    assert enters.mean() > 0.9
+    assert jump(entry[order][enters[order]]) < 0.2 * jump(entry[enters])
     assert jump(d.numpy()[order]) < 0.2 * jump(d.numpy())
+    # Stiff rays get a place in the order too: starting inside the box, parallel to a
+    # slab outside it, of zero length, NaN, infinite.
+    odd = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [0.0, 0.0, 0.0], [np.nan, 0.0, 0.0], [np.inf, 1.0, 1.0]],
+                   np.float32)
+    way = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]], np.float32)
+    mixed_o, mixed_d = np.concatenate((o.numpy(), odd)), np.concatenate((d.numpy(), way))
+    odd_order = K._morton_order(mixed_o, mixed_d, scene.box)
+    assert odd_order.dtype == np.int32 and np.array_equal(np.sort(odd_order), np.arange(len(mixed_o)))
     # Few rays are traced as they come.
     order, limits = scene.plan(o.numpy()[:1000], d.numpy()[:1000])
     assert order is None and limits[4] == 0  # each ray by itself
@@ -157,34 +174,6 @@ def test_sorted_coherent_and_one_by_one_paths_agree_with_the_torch_search(dtype,
         assert_same_hits(hit, reference, rtol)
 
 
-@pytest.mark.parametrize("together", [False, True])
-def test_camera_rays_through_a_grid_s_edges_and_vertices_all_hit(together, monkeypatch):
-    """Packets on a flat grid of triangles, ray by ray or together, the rays aimed
-    exactly at its vertices and edge midpoints: watertight, each ray hits, at the aimed
-    point."""
-    force(monkeypatch, together)
-    n = 24
-    u = torch.linspace(-1, 1, n + 1, dtype=torch.float64)
-    y, x = torch.meshgrid(u, u, indexing="ij")
-    v = torch.stack((x, y, torch.zeros_like(x)), -1).reshape(-1, 3)
-    k = torch.arange(n * (n + 1)).reshape(n, n + 1)[:, :n].reshape(-1)
-    f = torch.cat((torch.stack((k, k + 1, k + n + 2), 1), torch.stack((k, k + n + 2, k + n + 1), 1)))
-    inner = v[(v[:, :2].abs() < 0.999).all(1)]
-    mids = (inner[:-1] + inner[1:]) / 2
-    targets = torch.cat((inner, mids[(mids[:, :2].abs() < 0.999).all(1)]))
-    eye = torch.tensor([0.013, -0.021, -3.0], dtype=torch.float64)
-    d = targets - eye
-    d = d / d.norm(dim=1, keepdim=True)
-    o = eye.expand_as(d).contiguous()
-    for dtype in (torch.float32, torch.float64):
-        mesh = Mesh(v.to(dtype), f)
-        with torch.no_grad():
-            hit = mesh.intersect(Rays(o.to(dtype), d.to(dtype)))
-        assert bool(hit.mask.all()), f"{int((~hit.mask).sum())} rays passed through"
-        tol = 1e-5 if dtype == torch.float32 else 1e-12
-        assert float((hit.point.double() - targets).abs().max()) < tol
-
-
 def grid_and_edge_rays(n=24):
     """A flat grid of 2 n^2 triangles and rays from one eye aimed exactly at its inner
     vertices and edge midpoints (most of which Embree's float32 query, moved sideways,
@@ -200,6 +189,22 @@ def grid_and_edge_rays(n=24):
     eye = torch.tensor([0.013, -0.021, -3.0], dtype=torch.float64)
     d = targets - eye
     return v, f, eye.expand_as(d).contiguous(), d / d.norm(dim=1, keepdim=True), targets
+
+
+@pytest.mark.parametrize("together", [False, True])
+def test_camera_rays_through_a_grid_s_edges_and_vertices_all_hit(together, monkeypatch):
+    """Packets on a flat grid of triangles, ray by ray or together, the rays aimed
+    exactly at its vertices and edge midpoints: watertight, each ray hits, at the aimed
+    point."""
+    force(monkeypatch, together)
+    v, f, o, d, targets = grid_and_edge_rays()
+    for dtype in (torch.float32, torch.float64):
+        mesh = Mesh(v.to(dtype), f)
+        with torch.no_grad():
+            hit = mesh.intersect(Rays(o.to(dtype), d.to(dtype)))
+        assert bool(hit.mask.all()), f"{int((~hit.mask).sum())} rays passed through"
+        tol = 1e-5 if dtype == torch.float32 else 1e-12
+        assert float((hit.point.double() - targets).abs().max()) < tol
 
 
 @pytest.mark.parametrize("soup", [False, True])
