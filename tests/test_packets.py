@@ -216,18 +216,17 @@ def test_the_compiled_ring_settle_gives_the_torch_settle_s_record(dtype, soup, m
     to the last bit (torch's o + t d may round once, with a fused multiply-add), on a
     shared-vertex grid and on the same grid as a soup (the ring found by position). Each
     ray hits, at its aimed point."""
-    from core.surfaces import mesh as mesh_module
     v, f, o, d, targets = grid_and_edge_rays()
     if soup:
         v, f = v[f].reshape(-1, 3), torch.arange(3 * len(f)).reshape(-1, 3)
     mesh = Mesh(v.to(dtype), f)
     rays = Rays(o.to(dtype), d.to(dtype))
+    seen = spy_on_settle_side(monkeypatch)
     with torch.no_grad():
-        _, status = mesh_module._fused_forward(mesh, mesh.embree(), rays.origin, rays.direction, mesh.vertices)
         compiled = mesh.intersect(rays)
         monkeypatch.setattr(Mesh, "_settle_side", lambda self, origin, direction, vertices, hit, rows: rows)
         by_torch = mesh.intersect(rays)
-    assert int((status == 2).sum()) > 100  # the case under test happens
+    assert seen[0] > 100  # the case under test happens
     for name in ("t", "normal", "mask", "front", "index"):
         assert torch.equal(getattr(compiled, name), getattr(by_torch, name)), name
     ulp = torch.finfo(dtype).eps * (1 + compiled.point.abs())
@@ -235,6 +234,41 @@ def test_the_compiled_ring_settle_gives_the_torch_settle_s_record(dtype, soup, m
     assert bool(compiled.mask.all())
     tol = 1e-5 if dtype == torch.float32 else 1e-12
     assert float((compiled.point.double() - targets).abs().max()) < tol
+
+
+def spy_on_settle_side(monkeypatch):
+    """How many rows each call of `Mesh._settle_side` gets (a list, filled as it runs)."""
+    seen, real = [], Mesh._settle_side
+
+    def spy(self, origin, direction, vertices, hit, rows):
+        seen.append(len(rows))
+        return real(self, origin, direction, vertices, hit, rows)
+    monkeypatch.setattr(Mesh, "_settle_side", spy)
+    return seen
+
+
+def test_gradients_through_the_compiled_ring_settle_match_the_torch_settle_s(monkeypatch):
+    """With gradients, the rays just outside their Embree face are settled compiled
+    inside `_FusedHit`'s forward pass, whose closed-form backward pass then differentiates
+    their new faces: the vertex, origin and direction gradients equal (to 1e-12) those
+    of the torch settle, which recomputes those rows by the autograd second phase."""
+    v, f, o, d, _ = grid_and_edge_rays()
+    g = torch.Generator().manual_seed(3)
+    weights = torch.randn(len(o), 7, generator=g, dtype=torch.float64)
+
+    def grads():
+        vv, oo, dd = (x.clone().requires_grad_() for x in (v, o, d))
+        hit = Mesh(vv, f).intersect(Rays(oo, dd))
+        loss(hit, weights).backward()
+        return hit, vv.grad, oo.grad, dd.grad
+    seen = spy_on_settle_side(monkeypatch)
+    compiled = grads()
+    assert seen[0] > 100
+    monkeypatch.setattr(Mesh, "_settle_side", lambda self, origin, direction, vertices, hit, rows: rows)
+    by_torch = grads()
+    assert torch.equal(compiled[0].index, by_torch[0].index) and bool(compiled[0].mask.all())
+    for a, b in zip(compiled[1:], by_torch[1:]):
+        assert float((a - b).abs().max()) <= 1e-12 * float(b.abs().max())
 
 
 def torch_reference(v, f, o, d, weights):

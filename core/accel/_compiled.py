@@ -125,7 +125,9 @@ def _fused(scene, origin, direction, order, faces, vertices, corners, ulps, marg
     rejects it and the ray passes inside the face too near its start (the surface it
     leaves), 2 where it passes outside (its `mask` false; the caller settles both). A
     miss: t = inf, point = origin, normal 0, mask and front False, status 0.
-    `faces [F, 16]`: see `face_rows`."""
+    `faces [F, 16]`: see `face_rows`. `mask` must come all True and `status` all 0:
+    only the rays that differ are written there (one write to memory out of cache
+    fewer per array and ray, where the rays are sorted)."""
     ray, iray, valid, args = _buffers()
     sorted_ = order.shape[0] > 0
     if sorted_:  # the rays in that order, read once (independent loads overlap)
@@ -151,7 +153,6 @@ def _fused(scene, origin, direction, order, faces, vertices, corners, ulps, marg
             f = found[j - start]
             if f < 0:
                 _put_miss(r, ox, oy, oz, index, t, point, normal, mask, front)
-                status[r] = 0
                 continue
             row = faces[f]
             tt, px, py, pz = _put_hit(r, f, ox, oy, oz, dx, dy, dz, row, index, t, point, normal, mask, front)
@@ -162,18 +163,18 @@ def _fused(scene, origin, direction, order, faces, vertices, corners, ulps, marg
             reach = reach_k * (2.0 * max(max(abs(ox), abs(oy)), abs(oz)) + scale)
             dinf = max(max(abs(dx), abs(dy)), abs(dz))
             if min(u, v) >= margin and u + v <= 1.0 - margin and tt * dinf > reach:
-                status[r] = 0
                 continue
             hit, near = _woop(ox, oy, oz, dx, dy, dz, vertices, corners[f, 0], corners[f, 1], corners[f, 2], ulps)
-            mask[r] = hit
-            status[r] = 0 if hit else 1 if near else 2
+            if not hit:
+                mask[r] = False
+                status[r] = 1 if near else 2
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
 def _put_hit(r, f, ox, oy, oz, dx, dy, dz, row, index, t, point, normal, mask, front):
     """Row r of the hit record for face f (its `face_rows` row): t to its plane, the
     point, the unit normal, the side, as `triangles.second_phase` computes them; the
-    kernel's verdict is the caller's (mask True here). Returns (t, point)."""
+    kernel's verdict is the caller's (its `mask`, left as it is). Returns (t, point)."""
     index[r] = f
     den = row[3] * dx + row[4] * dy + row[5] * dz
     num = row[3] * (row[0] - ox) + row[4] * (row[1] - oy) + row[5] * (row[2] - oz)
@@ -183,7 +184,6 @@ def _put_hit(r, f, ox, oy, oz, dx, dy, dz, row, index, t, point, normal, mask, f
     point[r, 0], point[r, 1], point[r, 2] = px, py, pz
     normal[r, 0], normal[r, 1], normal[r, 2] = row[12], row[13], row[14]
     front[r] = den < 0
-    mask[r] = True
     return tt, px, py, pz
 
 
@@ -209,6 +209,7 @@ def _put_rows(rows, found, origin, direction, faces, index, t, point, normal, ma
         else:
             _put_hit(r, f, ox, oy, oz, direction[r, 0], direction[r, 1], direction[r, 2], faces[f], index, t, point,
                      normal, mask, front)
+            mask[r] = True
 
 
 @numba.njit(nogil=True, cache=True)
@@ -241,6 +242,7 @@ def _settle_side(rows, origin, direction, vertices, corners, ulps, welded, offse
             count += 1
             continue
         _put_hit(r, best, ox, oy, oz, dx, dy, dz, faces[best], index, t, point, normal, mask, front)
+        mask[r] = True
     return left[:count]
 
 

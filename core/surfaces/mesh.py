@@ -299,19 +299,11 @@ class Mesh(Surface):
             hit, status = _fused_forward(self, index, origin.detach(), direction.detach(), vertices.detach(), out)
         # (numpy, on one thread: a torch op this long would wake its OpenMP workers, whose
         # spinning then takes the cores from the next query's threads)
-        flags = status.numpy()
-        rows = np.flatnonzero(flags != 0)  # (a bool array's is 15 times faster than int8's)
-        if rows.size and not graded:
-            # the rays just outside their face, by the ring search compiled (the record
-            # mended in place); those it leaves, and the rays near their start, as below
-            side = rows[flags[rows] == 2]
-            left = self._settle_side(origin.detach(), direction.detach(), vertices.detach(), hit, side)
-            rows = np.sort(np.concatenate((rows[flags[rows] == 1], left)))
-        rows = torch.from_numpy(rows)
+        rows = torch.from_numpy(np.flatnonzero(status.numpy() != 0))  # (15 times faster on bool than int8)
         return self._settle(hit, rays, vertices, rows, status[rows] == 1, packed=True) if rows.numel() else hit
 
     def _settle_side(self, origin, direction, vertices, hit, rows):
-        """`embree.settle` for `rows` of the record `hit` (no gradients) whose ray passes
+        """`embree.settle` for `rows` of the record `hit` (numpy views; no gradients) whose ray passes
         just outside its Embree face, compiled: the ring search
         (`_compiled._settle_side`), then for the rows it leaves the exact search where
         `embree._exact_search` makes it by bounding spheres; the record is mended in
@@ -340,12 +332,23 @@ def _fused_forward(mesh, index, origin, direction, vertices, out=None):
     m, dtype = origin.shape[0], origin.dtype
     if out is None:
         out = torch.empty(m, 2, 3, dtype=dtype)
-    hit = Hit(torch.empty(m, dtype=dtype), out[:, 0], out[:, 1], torch.empty(m, dtype=torch.bool),
+    # mask all True and status all 0 to start with (see `_compiled._fused`), by numpy on
+    # this thread (a torch fill this long would wake its OpenMP workers)
+    hit = Hit(torch.empty(m, dtype=dtype), out[:, 0], out[:, 1], torch.from_numpy(np.ones(m, np.bool_)),
               torch.empty(m, dtype=torch.bool), torch.empty(m, dtype=torch.long))
-    status = torch.empty(m, dtype=torch.int8)
+    status = torch.from_numpy(np.zeros(m, np.int8))
     arrays = [x.numpy() for x in (hit.index, hit.t, hit.point, hit.normal, hit.mask, hit.front, status)]
     rows = mesh._cached(("rows", dtype), lambda: face_rows(*mesh.face_table(dtype)))
     index.intersect(origin, direction, rows, vertices, mesh.faces, CHECK_MARGIN, arrays)
+    # the rays just outside their face, settled here (compiled; their records mended in
+    # place, so that `_FusedHit` saves the final faces and distances); the rays that this
+    # leaves, and those near their start, keep their status for `Mesh._settle`
+    flags = arrays[-1]
+    side = np.flatnonzero(flags == 2)
+    if side.size:
+        left = mesh._settle_side(origin, direction, vertices, hit, side)
+        flags[side] = 0
+        flags[left] = 2
     return hit, status
 
 
