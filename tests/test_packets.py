@@ -271,17 +271,38 @@ def test_gradients_through_the_compiled_ring_settle_match_the_torch_settle_s(mon
         assert float((a - b).abs().max()) <= 1e-12 * float(b.abs().max())
 
 
-def torch_reference(v, f, o, d, weights):
+def torch_reference(v, f, o, d, weights, over=("t", "point", "normal")):
     """The hit record and gradients by the torch BVH and the torch second phase, under autograd."""
     vv, oo, dd = (x.clone().requires_grad_() for x in (v, o, d))
     hit = Mesh(vv, f, backend="torch").intersect(Rays(oo, dd))
-    loss(hit, weights).backward()
+    loss(hit, weights, over).backward()
     return hit, vv.grad, oo.grad, dd.grad
 
 
-def loss(hit, weights):
-    return (torch.where(hit.mask, hit.t, 0) * weights[:, 0]).sum() + (hit.point * weights[:, 1:4]).sum() \
-        + (hit.normal * weights[:, 4:7]).sum()
+def loss(hit, weights, over=("t", "point", "normal")):
+    """A weighted sum over the fields named in `over` (the others get no gradient)."""
+    terms = dict(t=lambda: (torch.where(hit.mask, hit.t, 0) * weights[:, 0]).sum(),
+                 point=lambda: (hit.point * weights[:, 1:4]).sum(), normal=lambda: (hit.normal * weights[:, 4:7]).sum())
+    return sum(terms[name]() for name in over)
+
+
+@pytest.mark.parametrize("over", [("t",), ("point",), ("normal",), ("t", "normal")])
+def test_fused_gradients_of_a_loss_over_some_fields(over):
+    """A loss over some of t, points and normals (the others get no gradient, and the
+    compiled backward skips their terms): the same gradients as autograd through the
+    torch second phase."""
+    v, f = icosphere(3, dtype=torch.float64)
+    o, d = scattered_rays(6000, seed=11, target=1.3)
+    weights = torch.randn(len(o), 7, generator=torch.Generator().manual_seed(12), dtype=torch.float64)
+    _, gv_ref, go_ref, gd_ref = torch_reference(v, f, o, d, weights, over)
+    vv, oo, dd = (x.clone().requires_grad_() for x in (v, o, d))
+    loss(Mesh(vv, f).intersect(Rays(oo, dd)), weights, over).backward()
+    assert float((vv.grad - gv_ref).norm() / gv_ref.norm()) < 1e-12
+    for ours, theirs in ((oo.grad, go_ref), (dd.grad, gd_ref)):
+        if over == ("normal",):  # the normals do not depend on the rays
+            assert theirs is None and (ours is None or not ours.any())
+        else:
+            assert float((ours - theirs).norm() / theirs.norm()) < 1e-12
 
 
 def test_fused_gradients_match_autograd_of_the_torch_second_phase():

@@ -448,7 +448,8 @@ def _backward(origin, direction, vertices, faces, index, t, gt, gp, gn, go, gd, 
     """Gradients of the hit record (`_fused`'s t, point = origin + t direction and unit
     normal, for the faces `index`, -1: a miss) with respect to the ray origins,
     directions and vertex positions, given those of the outputs `gt [m]`, `gp [m, 3]`,
-    `gn [m, 3]`: added into `go`, `gd` (if not empty) and `gv [V, 3]`. For a face
+    `gn [m, 3]` (`gp`, `gn` empty: none, their terms skipped): added into `go`, `gd` (if
+    not empty) and `gv [V, 3]`. For a face
     p0 p1 p2, n = (p1 - p0) x (p2 - p0), t = n.(p0 - o) / n.d, so
     dt/do = -n / n.d, dt/dd = -t n / n.d, dt/dp0 = n / n.d (directly) and
     dt/dn = (p0 - o - t d) / n.d; d(n / |n|)/dn = (I - u u^T) / |n|; and a gradient G
@@ -456,10 +457,12 @@ def _backward(origin, direction, vertices, faces, index, t, gt, gp, gn, go, gd, 
     m = origin.shape[0]
     rays = go.shape[0] > 0
     dirs = gd.shape[0] > 0
+    points = gp.shape[0] > 0
+    normals = gn.shape[0] > 0
     for r in range(m):
         f = index[r]
         if f < 0:
-            if rays:
+            if rays and points:
                 for j in range(3):
                     go[r, j] += gp[r, j]
             continue
@@ -470,10 +473,12 @@ def _backward(origin, direction, vertices, faces, index, t, gt, gp, gn, go, gd, 
         nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
         dx, dy, dz = np.float64(direction[r, 0]), np.float64(direction[r, 1]), np.float64(direction[r, 2])
         den = nx * dx + ny * dy + nz * dz
-        ln = np.sqrt(nx * nx + ny * ny + nz * nz)
         tt = np.float64(t[r])
-        gpx, gpy, gpz = np.float64(gp[r, 0]), np.float64(gp[r, 1]), np.float64(gp[r, 2])
+        gpx, gpy, gpz = 0.0, 0.0, 0.0
+        if points:
+            gpx, gpy, gpz = np.float64(gp[r, 0]), np.float64(gp[r, 1]), np.float64(gp[r, 2])
         gx, gy, gz = 0.0, 0.0, 0.0  # the gradient on n
+        ln = np.sqrt(nx * nx + ny * ny + nz * nz) if normals else 0.0
         if ln > 0:  # the unit normal's share
             ux, uy, uz = nx / ln, ny / ln, nz / ln
             gnx, gny, gnz = np.float64(gn[r, 0]), np.float64(gn[r, 1]), np.float64(gn[r, 2])

@@ -229,8 +229,9 @@ class EmbreeIndex:
         def share(lo, hi):
             rows = slice(lo, hi)
             into = sums.setdefault(lo, gv if lo == 0 else np.zeros_like(gv))
-            packets.backward(origin[rows], direction[rows], vertices, faces, index[rows], t[rows], gt[rows], gp[rows],
-                             gn[rows], go[rows] if go.shape[0] else go, gd[rows] if gd.shape[0] else gd, into)
+            part = lambda x: x[rows] if x.shape[0] else x  # (an empty gradient stays empty)
+            packets.backward(origin[rows], direction[rows], vertices, faces, index[rows], t[rows], gt[rows], part(gp),
+                             part(gn), part(go), part(gd), into)
         _shares(m, cpus(), m // QUERY_CHUNK, share)
         for lo, extra in sums.items():
             if lo:

@@ -372,7 +372,9 @@ class _FusedHit(torch.autograd.Function):
     def backward(ctx, gt, gp, gn, *_):
         origin, direction, vertices, t = ctx.saved_tensors
         zeros = lambda x: torch.from_numpy(np.zeros(tuple(x.shape), x.numpy().dtype))  # no OpenMP fill
-        gt, gp, gn = (zeros(x) if g is None else g.contiguous() for g, x in zip((gt, gp, gn), (t, origin, origin)))
+        gt = zeros(t) if gt is None else gt.contiguous()
+        # no gradient on the points or the normals: empty, and `_backward` skips their terms
+        gp, gn = (origin.new_empty(0, 3) if g is None else g.contiguous() for g in (gp, gn))
         need_o, need_d, need_v = ctx.needs_input_grad[:3]
         go = zeros(origin) if need_o else origin.new_empty(0, 3)
         gd = zeros(direction) if need_d else direction.new_empty(0, 3)
