@@ -213,37 +213,26 @@ def _put_rows(rows, found, origin, direction, faces, index, t, point, normal, ma
 
 
 @numba.njit(nogil=True, cache=True)
-def _settle_side(rows, origin, direction, vertices, corners, ulps, welded, offsets, around, faces,
-                 index, t, point, normal, mask, front):
-    """`embree.settle`'s ring search for the `rows` that `_fused` gave status 2 (the ray
-    passes just outside Embree's face): the kernel's nearest face among those sharing a
-    vertex, by position (`welded` faces; `offsets`, `around`: `Mesh.rings`), with that
-    face, ties to the lowest index, as `_nearest_of`; the record rewritten there, as
-    `second_phase` writes it. Returns the rows where no face of the ring is hit (left
-    for the exact search)."""
-    left = np.empty(rows.shape[0], np.int64)
-    count = 0
+def _ring_nearest(rows, origin, direction, vertices, corners, ulps, welded, offsets, around, index):
+    """`embree._ring_search` for the `rows` whose ray passes just outside its Embree face
+    `index[r]` (`_fused`'s status 2): the kernel's nearest face among those sharing a
+    vertex with it, by position (`welded` faces; `offsets`, `around`: `Mesh.rings`), ties
+    to the lowest index, as `_nearest_of`; -1 where none of them is hit."""
+    found = np.full(rows.shape[0], -1, np.int64)
     for i in range(rows.shape[0]):
         r = rows[i]
         ox, oy, oz = origin[r, 0], origin[r, 1], origin[r, 2]
         dx, dy, dz = direction[r, 0], direction[r, 1], direction[r, 2]
-        was = index[r]
-        best, near_t = -1, np.inf
+        near_t = np.inf
         for c in range(3):
-            w = welded[was, c]
+            w = welded[index[r], c]
             for s in range(offsets[w], offsets[w + 1]):
                 f = around[s]
                 hit, _, tt = _woop_t(ox, oy, oz, dx, dy, dz, vertices, corners[f, 0], corners[f, 1], corners[f, 2],
                                      ulps)
-                if hit and (tt < near_t or (tt == near_t and f < best)):
-                    near_t, best = tt, f
-        if best < 0:
-            left[count] = r
-            count += 1
-            continue
-        _put_hit(r, best, ox, oy, oz, dx, dy, dz, faces[best], index, t, point, normal, mask, front)
-        mask[r] = True
-    return left[:count]
+                if hit and (tt < near_t or (tt == near_t and f < found[i])):
+                    near_t, found[i] = tt, f
+    return found
 
 
 @numba.njit(nogil=True, cache=True, inline="always")

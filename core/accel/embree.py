@@ -334,12 +334,18 @@ def _ring_search(mesh, origin, direction, vertices, index, packed=False):
 def _exact_search(mesh, origin, direction, packed=False):
     """The kernel's nearest triangle: for a few rays by testing every triangle whose
     bounding sphere the ray's line passes through, else with the BVH."""
-    if origin.shape[0] * len(mesh) <= (1 << 24) or len(mesh) <= 64:
+    if by_spheres(origin.shape[0], len(mesh)):
         centre, radius = mesh.bounding_spheres(origin.dtype)
         if packed:  # the same search, compiled
             return packets.nearest_all(origin, direction, mesh.vertices.detach().to(origin.dtype), mesh.faces, centre, radius)
         return sphere_filtered_search(origin, direction, mesh.triangles.detach().to(origin.dtype), centre, radius)
     return mesh.bvh(origin.dtype).search(origin, direction)
+
+
+def by_spheres(rays, faces):
+    """Whether `_exact_search` tests every face's bounding sphere for these many rays
+    (else it asks the BVH)."""
+    return rays * faces <= (1 << 24) or faces <= 64
 
 
 def sphere_filtered_search(origin, direction, triangles, centre, radius, tile=1 << 22):

@@ -38,7 +38,7 @@ import torch
 
 from .. import _checks, kernels
 from ..accel.bvh import TorchBVH, brute_force_search
-from ..accel.embree import EmbreeIndex, embree_available, settle
+from ..accel.embree import EmbreeIndex, by_spheres, embree_available, settle
 from ..accel import packets
 from ..accel.packets import face_rows
 from ..ray import Hit, Rays
@@ -291,8 +291,7 @@ class Mesh(Surface):
         same compiled pass (`core.accel.packets`; with gradients through `_FusedHit`); the
         rays whose face the kernel rejects are settled as in `_intersect`."""
         origin, direction = rays.origin, rays.direction
-        graded = torch.is_grad_enabled() and (origin.requires_grad or direction.requires_grad or vertices.requires_grad)
-        if graded:
+        if torch.is_grad_enabled() and (origin.requires_grad or direction.requires_grad or vertices.requires_grad):
             *fields, status = _FusedHit.apply(origin, direction, vertices, self, index)
             hit = Hit(*fields)
         else:
@@ -303,24 +302,28 @@ class Mesh(Surface):
         return self._settle(hit, rays, vertices, rows, status[rows] == 1, packed=True) if rows.numel() else hit
 
     def _settle_side(self, origin, direction, vertices, hit, rows):
-        """`embree.settle` for `rows` of the record `hit` (numpy views; no gradients) whose ray passes
-        just outside its Embree face, compiled: the ring search
-        (`_compiled._settle_side`), then for the rows it leaves the exact search where
-        `embree._exact_search` makes it by bounding spheres; the record is mended in
-        place. The rows left for the BVH's search come back."""
+        """`embree.settle` for `rows` of the record `hit` (numpy views; no gradients) whose
+        ray passes just outside its Embree face, compiled: the ring search
+        (`_compiled._ring_nearest`), then for the rows it leaves the exact search where
+        `embree._exact_search` makes it by bounding spheres; the records are mended in
+        place (`_compiled._put_rows`). The rows left for the BVH's search come back."""
         if not rows.size:
             return rows
         k = packets.compiled()
         offsets, around = self.rings()
         table = self._cached(("rows", vertices.dtype), lambda: face_rows(*self.face_table(vertices.dtype))).numpy()
         o, d, v = origin.contiguous().numpy(), direction.contiguous().numpy(), vertices.contiguous().numpy()
-        record = [getattr(hit, n).numpy() for n in ("index", "t", "point", "normal", "mask", "front")]
+        faces, record = self.faces.numpy(), [getattr(hit, n).numpy() for n in ("index", "t", "point", "normal",
+                                                                             "mask", "front")]
         ulps = packets._ulps(vertices)
-        left = k._settle_side(rows, o, d, v, self.faces.numpy(), ulps, self.welded_faces().numpy(), offsets.numpy(),
-                              around.numpy(), table, *record)
-        if left.size and (left.size * len(self) <= (1 << 24) or len(self) <= 64):
+        found = k._ring_nearest(rows, o, d, v, faces, ulps, self.welded_faces().numpy(), offsets.numpy(),
+                                around.numpy(), record[0])
+        ringed = found >= 0
+        k._put_rows(rows[ringed], found[ringed], o, d, table, *record)
+        left = rows[~ringed]
+        if left.size and by_spheres(left.size, len(self)):
             centre, radius = self.bounding_spheres(vertices.dtype)
-            found = k._nearest_all(o[left], d[left], v, self.faces.numpy(), ulps, centre.numpy(), radius.numpy())
+            found = k._nearest_all(o[left], d[left], v, faces, ulps, centre.numpy(), radius.numpy())
             k._put_rows(left, found, o, d, table, *record)
             return left[:0]
         return left
