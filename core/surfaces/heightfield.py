@@ -21,8 +21,9 @@ u, v in [0, 1], cell (j, i) is
 (de Boor, A Practical Guide to Splines, 1978). Per cell the 16 coefficients of its bicubic
 polynomial, C = M P M^T for the 4 x 4 basis matrix M, are computed differentiably from
 the heights on each trace (`spline_table`); an evaluation is then a gather of 16 numbers
-and Horner's rule, and gradients reach the heights through that table (`SplineSample`:
-one scatter of a [k, 16] outer product in the backward pass).
+and Horner's rule, and gradients reach the heights (`SplineSample`: each ray's gradient
+with respect to its cell's 16 coefficients, M^T G M, scattered onto the 4 x 4 control
+heights its cell reads, in one scatter for all rays).
 
 Intersection of the top, in the project's two phases:
 1. search without gradients: each ray is clipped to the box of the rectangle and the slab
@@ -137,19 +138,21 @@ def _powers(x):
 
 
 class SplineSample(torch.autograd.Function):
-    """`(h, h_u, h_v, h_uu, h_uv, h_vv)` of the cell polynomials `table` `[cells, 16]` at
-    cells `rows` and cell coordinates u, v, differentiable (once) with respect to the
-    table, u and v through the first three (the second derivatives are returned without
-    gradients, for first-order corrections). The backward pass writes the table's
-    gradient with one scatter of a `[k, 16]` outer product, instead of autograd's
-    gradients of 16 column gathers or of strided slices (which fill `[k, 16]` zeros for
-    each slice)."""
+    """`(h, h_u, h_v, h_uu, h_uv, h_vv)` of the cell polynomials (`columns` `[16, cells]`, the
+    table of the extended control net `net` `[ny + 2, nx + 2]`) at cells `rows` and cell
+    coordinates u, v, differentiable (once) with respect to the net, u and v through the
+    first three (the second derivatives are returned without gradients, for first-order
+    corrections). The backward pass writes the net's gradient directly: a ray's gradient
+    G `[4, 4]` with respect to its cell's coefficients C = M P M^T is M^T G M with respect to
+    the 4 x 4 patch P of the net it reads, added to the net with one scatter of `[k, 16]`.
+    Its cost grows with the rays, not with the grid (a differentiable table would cost
+    16 numbers per cell on every trace: 2.5 s of a 5.5 s design step on a 1024 x 1024 grid)."""
 
     @staticmethod
-    def forward(ctx, table, columns, rows, u, v):
+    def forward(ctx, net, columns, rows, u, v):
         out = cell_polynomials(columns, rows, u, v, order=2)
         ctx.save_for_backward(rows, u, v, *out[1:])
-        ctx.cells = table.shape[0]
+        ctx.net_shape = tuple(net.shape)
         ctx.mark_non_differentiable(*out[3:])
         return tuple(out)
 
@@ -157,7 +160,7 @@ class SplineSample(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, gh, ghu, ghv, *_):
         rows, u, v, hu, hv, huu, huv, hvv = ctx.saved_tensors
-        grad_table = grad_u = grad_v = None
+        grad_net = grad_u = grad_v = None
         if ctx.needs_input_grad[0]:
             # d h / d C[q, p] = v^q u^p, d h_u / d C[q, p] = v^q p u^(p-1), d h_v / d C[q, p] = q v^(q-1) u^p.
             U, dU = _powers(u)
@@ -166,12 +169,19 @@ class SplineSample(torch.autograd.Function):
             B = torch.stack(V, -1)  # [k, 4] over q
             D = torch.stack([ghv * b for b in dV], -1)
             G = (B.unsqueeze(-1) * A.unsqueeze(-2)).addcmul_(D.unsqueeze(-1), torch.stack(U, -1).unsqueeze(-2))
-            grad_table = torch.zeros((ctx.cells, 16), dtype=u.dtype, device=u.device).index_add_(0, rows, G.reshape(-1, 16))
+            M = torch.tensor(BASIS, dtype=u.dtype, device=u.device) / 6.0
+            patch = M.T @ G @ M  # [k, 4 (l along y), 4 (k along x)]
+            rows_net, cols_net = ctx.net_shape
+            j = torch.div(rows, cols_net - 3, rounding_mode="floor")
+            first = j * cols_net + (rows - j * (cols_net - 3))  # the patch's first node in the flat net
+            offsets = (torch.arange(4, device=u.device).view(4, 1) * cols_net + torch.arange(4, device=u.device)).view(1, 16)
+            grad_net = torch.zeros(rows_net * cols_net, dtype=u.dtype, device=u.device).index_add_(
+                0, (first.view(-1, 1) + offsets).reshape(-1), patch.reshape(-1)).view(rows_net, cols_net)
         if ctx.needs_input_grad[3]:
             grad_u = torch.addcmul(torch.addcmul(gh * hu, ghu, huu), ghv, huv)
         if ctx.needs_input_grad[4]:
             grad_v = torch.addcmul(torch.addcmul(gh * hv, ghu, huv), ghv, hvv)
-        return grad_table, None, None, grad_u, grad_v
+        return grad_net, None, None, grad_u, grad_v
 
 
 def _positive(value, name):
@@ -313,21 +323,6 @@ class Heightfield(Surface):
 
         return self._cached(("bounds",), build)
 
-    def table(self, dtype=None, device=None):
-        """The per-cell coefficients (`spline_table`) in `dtype` on `device`: built from the
-        heights with gradients where they require grad (every call: its own graph), else
-        cached until the heights change."""
-        dtype = dtype or self.heights.dtype
-        device = torch.device(device) if device is not None else self.heights.device
-        if torch.is_grad_enabled() and self.heights.requires_grad:
-            return spline_table(self.heights.to(device=device, dtype=dtype))
-
-        def build():
-            with torch.no_grad():
-                return spline_table(self.heights.detach().to(device=device, dtype=dtype))
-
-        return self._cached(("table", dtype, device), build)
-
     def columns(self, dtype=None, device=None):
         """The table's transpose `[16, cells]` without gradients (the search's evaluations),
         cached until the heights change."""
@@ -365,12 +360,14 @@ class Heightfield(Surface):
         """`(h, h_x, h_y)` and the detached second derivatives `(h_xx, h_xy, h_yy)` at local
         x, y `[k]`, differentiable with respect to x, y and the heights (once)."""
         rows, u, v = self._locate(x, y)
-        table = self.table(dtype, device)
         columns = self.columns(dtype, device)
-        if not (torch.is_grad_enabled() and (table.requires_grad or u.requires_grad or v.requires_grad)):
+        heights = self.heights.requires_grad and torch.is_grad_enabled()
+        if not (heights or u.requires_grad or v.requires_grad):
             out = cell_polynomials(columns, rows, u, v, order=2)
         else:
-            out = SplineSample.apply(table, columns, rows, u, v)
+            net = extend(self.heights.to(device=device, dtype=dtype)) if heights else \
+                torch.empty((self.shape[0] + 2, self.shape[1] + 2), dtype=dtype, device=device)
+            out = SplineSample.apply(net, columns, rows, u, v)
         sx, sy = self.spacing
         return (out[0], out[1] * (1.0 / sx), out[2] * (1.0 / sy)), \
             (out[3] * (1.0 / (sx * sx)), out[4] * (1.0 / (sx * sy)), out[5] * (1.0 / (sy * sy)))
