@@ -15,28 +15,37 @@ Method, in two stages (after Schwartzburg, Testuz, Tagliasacchi and Pauly, "High
 computational caustic design", SIGGRAPH 2014: an optimal-transport map first, then a
 refinement of the surface against the simulated light):
 
-1. `transport_heights`: the optimal transport map T from the uniform beam to the target
-   density (squared distance cost) by entropic optimal transport on grids, coarse to fine
-   (`transport_map`: Sinkhorn's iterations in the log domain with the separable kernel and
-   eps scaling; about 10 s at 128 x 128 on two cores). T is the gradient of a convex
-   potential (Brenier), so it is a map a refracting face can make. For small angles a ray
-   leaving the face with slope grad h is turned by (n - 1) grad h, so the exit face must
-   have grad h(x) = (T(x) - x) / (distance (n - 1)); that gradient field is integrated to
-   heights by a least-squares Poisson solve (Neumann boundary, solved exactly in the
-   eigenbasis of the 1-D path Laplacians, i.e. the DCT-II). This handles targets with
-   black regions, which a linearised Monge-Ampere (Poisson on the density difference)
-   does not. (An earlier version matched particles by sliced 1-D transport, Pitie et al.
-   2005; its map is not a gradient map, and the curl that the Poisson solve dropped left
-   the cameraman's outline swollen: SSIM 0.45 against 0.60 with this map, 800,000 rays.)
-   The control heights are set to the integrated heights at the nodes (the B-spline
-   smooths them slightly; stage 2 corrects what remains).
-2. Adam on the control heights through the real refracting trace (`core.tracer.trace`
-   with gradients, Snell's law at the exact spline normals, no small-angle assumption):
-   at each step fresh stratified, jittered rays over the aperture; loss = the mean
-   squared difference between the Gaussian-blurred simulated image and the blurred
-   target, both in units of their mean pixel value, plus `smoothness` times the mean
-   square of the heights' second differences scaled to the dimensionless map Jacobian
-   distance (n - 1) h'' (so the weight does not depend on the size or the distance).
+1. `transport_heights`: the optimal transport from the uniform beam to the target density
+   (squared distance cost) by entropic optimal transport on grids, coarse to fine
+   (`_sinkhorn`: Sinkhorn's iterations in the log domain with the separable kernel and eps
+   scaling; about 50 s at 256 x 256 on two cores). The map T is the gradient of a convex
+   potential (Brenier): T(x) = x - grad f(x), and the face is that potential itself. For
+   small angles a ray leaving the face with slope grad h is turned by (n - 1) grad h, so
+   the face must be h = -f / (distance (n - 1)). f is evaluated at every control node of
+   the face as the soft c-transform of the target's dual (`transport_potential`), at a
+   blur of TEMPER = 2 times Sinkhorn's last eps (at 1 the white of a flat target ripples on
+   the transport's cell scale; at 3 the edges soften), so no map is interpolated and no
+   curl is left to integrate away.
+   Why the face is finer than the target (FACE_PER_PIXEL = 8 control heights per target
+   pixel, 2048 x 2048 at 256 x 256): where the target's bright part is disconnected or
+   not convex (a black silhouette on white), the map must jump, and f has a crease there,
+   a jump of its slope over a width of about eps / |jump|, far below a cell. A C2 spline
+   rounds a crease over about two control cells, and the light of that strip is swept
+   across the black: on the horse, 2.7 % of the white's level with one control height per
+   pixel (the first version: a map on the transport's grid, interpolated, then integrated
+   by a Poisson solve), 0.56 % at 4 per pixel and 0.30 % at 8 per pixel.
+2. Adam on a correction of the heights through the real refracting trace
+   (`core.tracer.trace` with gradients, Snell's law at the exact spline normals, no
+   small-angle assumption): a `refine` x `refine` grid (one per target pixel), added
+   bilinearly to the face's start, so the creases stay and the steps' ray noise is spread
+   over a pixel. At each step fresh stratified, jittered rays over the aperture; loss =
+   the mean squared difference between the Gaussian-blurred simulated image and the
+   blurred target, both in units of their mean pixel value, plus `smoothness` times the
+   mean square of the correction's second differences scaled to the dimensionless map
+   Jacobian distance (n - 1) h'' (so the weight does not depend on the size or the
+   distance). Adam's step moves light by 0.02 of a pixel (a larger one spends its noise
+   on the white: at 0.1 a 1024-grid horse went from SSIM 0.76 to 0.55 in 20 steps), and
+   the design is the bias-corrected running average of the iterates.
 
 `init="flat"` skips stage 1 (Adam from a flat face, which for most targets ends in a poor
 local minimum: rays must move tens of pixels, far beyond where the image's gradient reaches).
@@ -57,10 +66,13 @@ from .scene import Scene, trace
 from .surfaces.heightfield import Heightfield, extend
 
 D_LINE = 587.5618  # nm, the helium d line: the design wavelength
-MAX_DEFAULT_GRID = 256  # the default grid's largest (one control height per target pixel up to this)
-LR_PIXELS = 0.1  # Adam's step, in pixels of light moved on the receiver (the default lr)
+FACE_PER_PIXEL = 8  # the default face: control heights per target pixel along a side ...
+MAX_DEFAULT_GRID = 2048  # ... at most this many (module notes: the width of the face's creases)
+LR_PIXELS = 0.02  # Adam's step from the transport start, in pixels of light moved on the receiver
+FLAT_LR_PIXELS = 0.1  # the same from a flat face (light must move far: a larger step)
 AVERAGE = 0.9  # the weight of the running average of the heights (about 10 steps)
-TRANSPORT_RESOLUTION = 128  # the transport map's finest grid (m x m source cells and target cells)
+TRANSPORT_RESOLUTION = 256  # the transport's finest grid (m x m source cells and target cells)
+TEMPER = 2.0  # the potential's eps over Sinkhorn's last (module notes)
 BLUR_SIGMA = 0.7  # pixels, the loss's Gaussian blur
 
 
@@ -130,22 +142,26 @@ def _soft_min(potential, log_weight, cost_rows, cost_columns, eps):
     return -eps * torch.logsumexp(b.unsqueeze(0) - (cost_rows / eps).unsqueeze(1), dim=2)
 
 
-def transport_map(target, size, receiver=None, resolution=TRANSPORT_RESOLUTION, iterations=8, shrink=0.5):
-    """The optimal transport map (squared distance cost) from the uniform beam over the `size`
-    square to the density `target` `[H, W]` over the `receiver` square (row 0 the +y edge).
+def _grid_cost(size, receiver, m, nodes=None):
+    """The m target cell centres along either axis (receiver columns along +x, rows down from
+    +y) and the separable halves of the cost 0.5 |x - y|^2 against source points `nodes` (the
+    m source cell centres by default): `(x, yx, cost_rows [n, m], cost_columns [n, m])`."""
+    x = ((torch.arange(m, dtype=torch.float64) + 0.5) / m - 0.5) * size
+    yx = x * (receiver / size)
+    nodes = x if nodes is None else nodes
+    return x, yx, 0.5 * (nodes.view(-1, 1) + yx.view(1, -1)) ** 2, 0.5 * (nodes.view(-1, 1) - yx.view(1, -1)) ** 2
 
-    Entropic optimal transport by Sinkhorn's iterations in the log domain (Cuturi 2013), on
-    grids: the squared distance is separable, so one iteration is two log-sum-exps over m^3
-    terms instead of m^4 (the "convolutional" form of Solomon et al. 2015). Coarse to fine:
-    from 32 x 32 up to `resolution` x `resolution` (both grids, the target averaged over
-    cells), the potentials carried up bilinearly and the blur eps halved `iterations`
-    sweeps at a time (eps scaling, Schmitzer 2019) from (side / 2)^2 down to a quarter of a
-    finest cell squared. The map is the plan's barycentre, T(x_i) = sum_j pi_ij y_j / mu_i:
-    a gradient map (Brenier) up to the blur, so the heights integrate it without a curl
-    left over. Returns `(x, tx, ty)`: the m source cell centres along either axis (mm,
-    rising; row r of the source grid lies at y = x[r]) and the map's receiver coordinates
-    `[m, m]` (mm) of every source cell."""
-    receiver = size if receiver is None else receiver
+
+def _sinkhorn(target, size, receiver, resolution, iterations=8, shrink=0.5):
+    """Entropic optimal transport from the uniform beam over the `size` square to the density
+    `target` `[H, W]` over the `receiver` square (row 0 the +y edge), squared distance cost:
+    Sinkhorn's iterations in the log domain (Cuturi 2013) on m x m grids of both, where the
+    cost is separable, so one iteration is two log-sum-exps over m^3 terms instead of m^4
+    (the "convolutional" form of Solomon et al. 2015). Coarse to fine: from 32 x 32 up to
+    `resolution` (the target averaged over cells), the potentials carried up bilinearly and
+    eps halved `iterations` sweeps at a time (eps scaling, Schmitzer 2019) from (side / 2)^2
+    down to a quarter of a finest cell squared. Returns `(f, g, log_nu, eps, m)`: the duals
+    on the source and target grids, the target's log weights and the last eps."""
     target = torch.as_tensor(target, dtype=torch.float64).cpu()
     H, W = target.shape
     finest = max(min(int(resolution), H, W), 2)
@@ -160,11 +176,7 @@ def transport_map(target, size, receiver=None, resolution=TRANSPORT_RESOLUTION, 
         nu = nu / nu.sum()
         log_nu = torch.where(nu > 0, torch.log(nu.clamp(min=1e-300)), torch.full_like(nu, -math.inf))
         log_mu = torch.full((m, m), -2.0 * math.log(m), dtype=torch.float64)
-        x = ((torch.arange(m, dtype=torch.float64) + 0.5) / m - 0.5) * size
-        yx = x * (receiver / size)  # receiver columns run along +x
-        yy = -yx  # receiver rows run down from +y
-        cost_columns = 0.5 * (x.view(-1, 1) - yx.view(1, -1)) ** 2
-        cost_rows = 0.5 * (x.view(-1, 1) - yy.view(1, -1)) ** 2
+        _, _, cost_rows, cost_columns = _grid_cost(size, receiver, m)
         if f is None:
             f = torch.zeros((m, m), dtype=torch.float64)
             g = torch.zeros((m, m), dtype=torch.float64)
@@ -180,6 +192,19 @@ def transport_map(target, size, receiver=None, resolution=TRANSPORT_RESOLUTION, 
                 break
             eps = max(eps * shrink, last)
     f = _soft_min(g, log_nu, cost_rows, cost_columns, eps)
+    return f, g, log_nu, eps, scales[-1]
+
+
+def transport_map(target, size, receiver=None, resolution=TRANSPORT_RESOLUTION, iterations=8, shrink=0.5):
+    """The optimal transport map (squared distance cost) from the uniform beam over the `size`
+    square to the density `target` `[H, W]` over the `receiver` square (row 0 the +y edge),
+    by `_sinkhorn` at `resolution`: the plan's barycentre, T(x_i) = sum_j pi_ij y_j / mu_i,
+    a gradient map (Brenier) up to the blur. Returns `(x, tx, ty)`: the m source cell
+    centres along either axis (mm, rising; row r of the source grid lies at y = x[r]) and
+    the map's receiver coordinates `[m, m]` (mm) of every source cell."""
+    receiver = size if receiver is None else receiver
+    f, g, log_nu, eps, m = _sinkhorn(target, size, receiver, resolution, iterations, shrink)
+    x, yx, cost_rows, cost_columns = _grid_cost(size, receiver, m)
     a = g / eps + log_nu
 
     def moment(row_weight, column_weight):  # sum_j pi_ij w_j / mu_i for positive separable weights w
@@ -190,59 +215,43 @@ def transport_map(target, size, receiver=None, resolution=TRANSPORT_RESOLUTION, 
     one = torch.ones(m, dtype=torch.float64)
     mass = moment(one, one)
     tx = moment(one, yx + receiver) / mass - receiver  # shifted to positive weights and back
-    ty = moment(yy + receiver, one) / mass - receiver
+    ty = moment(-yx + receiver, one) / mass - receiver
     return x, tx, ty
 
 
-def _path_laplacian_basis(n, dtype):
-    """Eigenvalues and eigenvectors of D^T D for the forward difference D `[n - 1, n]` (the
-    Neumann path Laplacian; its eigenvectors are the DCT-II's)."""
-    D = torch.zeros((n - 1, n), dtype=dtype)
-    idx = torch.arange(n - 1)
-    D[idx, idx] = -1.0
-    D[idx, idx + 1] = 1.0
-    lam, Q = torch.linalg.eigh(D.T @ D)
-    return D, lam.clamp(min=0.0), Q
+def transport_potential(target, size, grid, receiver=None, resolution=TRANSPORT_RESOLUTION, temper=TEMPER):
+    """The transport's potential f `[grid, grid]` (mm^2) at the face's control nodes (node i
+    at -size/2 + i size / (grid - 1) along x, row r at that y): the soft c-transform of
+    `_sinkhorn`'s target dual g, f(x) = -e log sum_j nu_j exp((g_j - |x - y_j|^2 / 2) / e),
+    at e = `temper` times Sinkhorn's last eps. Its gradient is x - T(x) for the map T of
+    the plan at e: the beam's light moves by -grad f. Evaluated on any grid it is smooth
+    where the target is and creased where the map must jump (the transition is about
+    e / |jump| wide: far below a cell), which a map sampled on the transport's own grid and
+    interpolated is not (module notes)."""
+    receiver = size if receiver is None else receiver
+    _, g, log_nu, eps, m = _sinkhorn(target, size, receiver, resolution)
+    e = eps * float(temper)
+    nodes = torch.linspace(-size / 2, size / 2, int(grid), dtype=torch.float64)
+    _, _, cost_rows, cost_columns = _grid_cost(size, receiver, m, nodes)
+    b = torch.logsumexp((g / e + log_nu).unsqueeze(0) - (cost_columns / e).unsqueeze(1), dim=2)  # [node column, j_r]
+    f = torch.empty((len(nodes), len(nodes)), dtype=torch.float64)
+    rows = max(1, (1 << 24) // (len(nodes) * m))  # about 128 MB of terms at a time
+    for r in range(0, len(nodes), rows):
+        f[r:r + rows] = -e * torch.logsumexp(b.unsqueeze(0) - (cost_rows[r:r + rows] / e).unsqueeze(1), dim=2)
+    return f
 
 
-def integrate_gradient(gx, gy, spacing):
-    """Heights `[ny, nx]` (mean zero) whose forward differences best match, in least squares,
-    the gradient `(gx, gy)` `[ny, nx]` sampled at the nodes (averaged to the edges between
-    nodes) with node `spacing = (sx, sy)`; y is the first (row) axis, rising with the index.
-    Solved exactly in the eigenbasis of the path Laplacians (Neumann boundary)."""
-    ny, nx = gx.shape
-    sx, sy = spacing
-    Dx, lx, Qx = _path_laplacian_basis(nx, gx.dtype)
-    Dy, ly, Qy = _path_laplacian_basis(ny, gx.dtype)
-    ex = 0.5 * (gx[:, 1:] + gx[:, :-1]) * sx  # wanted h[:, i + 1] - h[:, i]
-    ey = 0.5 * (gy[1:] + gy[:-1]) * sy
-    rhs = ex @ Dx + Dy.T @ ey  # D^T e along each axis
-    # minimise |h Dx^T - ex|^2 + |Dy h - ey|^2: (Dy^T Dy) h + h (Dx^T Dx) = rhs
-    r = Qy.T @ rhs @ Qx
-    den = ly.view(-1, 1) + lx.view(1, -1)
-    den[0, 0] = 1.0
-    h = r / den
-    h[0, 0] = 0.0
-    return Qy @ h @ Qx.T
-
-
-def transport_heights(target, size, distance, grid, index, receiver=None, resolution=TRANSPORT_RESOLUTION):
+def transport_heights(target, size, distance, grid, index, receiver=None, resolution=TRANSPORT_RESOLUTION,
+                      temper=TEMPER):
     """Stage 1 (module notes): control heights `[grid, grid]` (float64) of an exit face that
     sends the uniform beam over the `size` square to the target's density (`target` `[H, W]`)
     on a `receiver` square (default `size`) `distance` beyond, for glass of index `index`, in
-    the small-angle approximation, from `transport_map` at `resolution`. The heights are
-    shifted so that the extended control net's lowest node is at 0."""
-    receiver = size if receiver is None else receiver
-    x, tx, ty = transport_map(target, size, receiver, resolution)
-    slope = torch.stack((tx - x.view(1, -1), ty - x.view(-1, 1))) / (distance * (index - 1.0))  # [2, m (y), m (x)]
-    # The slopes at the control nodes (x_i = -w/2 + i w / (grid - 1)), bilinear on the map's grid.
-    nodes = torch.linspace(-1.0, 1.0, grid, dtype=torch.float64)
-    gy_, gx_ = torch.meshgrid(nodes, nodes, indexing="ij")
-    where = torch.stack((gx_, gy_), -1).unsqueeze(0)  # grid_sample's (x, y); y = -1 is row 0 = the -y edge here
-    at_nodes = torch.nn.functional.grid_sample(slope.unsqueeze(0), where, mode="bilinear", padding_mode="border",
-                                               align_corners=False)[0]
-    spacing = size / (grid - 1)
-    h = integrate_gradient(at_nodes[0], at_nodes[1], (spacing, spacing))
+    the small-angle approximation: a ray leaving a face of slope grad h is turned by
+    (n - 1) grad h, so the face that moves light by -grad f (`transport_potential`) is
+    h = -f / (distance (n - 1)). The heights are shifted so that the extended control net's
+    lowest node is at 0."""
+    f = transport_potential(target, size, grid, receiver, resolution, temper)
+    h = -f / (distance * (index - 1.0))
     return h - extend(h).min()
 
 
@@ -274,17 +283,20 @@ class Designer:
     add-on steps it from a modal operator so Blender stays responsive). Arguments as `design`.
 
     `steps`: the planned number of steps (for the step's cosine decay; None: no decay).
-    After construction the transport start is done (`initial_heights`). `step()` runs one
-    Adam step and returns its loss; `image` is that step's simulated image (power, detached)
-    and `losses` every step's loss; `averaged` the running average of the heights.
-    `finish(final_rays)` traces the averaged heights once more with fresh rays and returns
-    the `Design`.
+    After construction the transport start is done (`initial_heights`, `[grid, grid]`).
+    Adam moves a correction `delta` `[refine, refine]` (zero at the start), added to the
+    start bilinearly on the face's grid (`face(delta)`). `step()` runs one Adam step and
+    returns its loss; `image` is that step's simulated image (power, detached) and `losses`
+    every step's loss; `averaged` the running average of the corrections (bias-corrected:
+    the first step's correction has the whole weight at first). `finish(final_rays)`
+    traces the face of the averaged correction once more with fresh rays and returns the
+    `Design`.
     """
 
-    def __init__(self, target, size=50.0, distance=300.0, grid=None, glass="N-BK7", thickness=5.0, rays=400_000,
+    def __init__(self, target, size=50.0, distance=300.0, grid=None, glass="N-BK7", thickness=5.0, rays=1_000_000,
                  lr=None, smoothness=1e-4, seed=0, init="transport", dtype=torch.float64, receiver=None,
                  blur=BLUR_SIGMA, wavelength=D_LINE, device="cpu", initial_rays=None, steps=None, average=AVERAGE,
-                 step_pixels=LR_PIXELS):
+                 step_pixels=None, refine=None):
         self.clock = time.perf_counter()
         if init not in ("transport", "flat"):
             raise ValueError(f"init: expected 'transport' or 'flat', got {init!r}")
@@ -292,6 +304,10 @@ class Designer:
             grid = default_grid(np.shape(target))
         if isinstance(grid, bool) or not isinstance(grid, int) or grid < 4:
             raise ValueError(f"grid: expected an integer >= 4, got {grid!r}")
+        if refine is None:
+            refine = min(grid, max(int(max(np.shape(target))), 4))
+        if isinstance(refine, bool) or not isinstance(refine, int) or not 4 <= refine <= grid:
+            raise ValueError(f"refine: expected an integer from 4 to grid ({grid}), got {refine!r}")
         for name, value in (("size", size), ("distance", distance), ("thickness", thickness)):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
                 raise ValueError(f"{name}: expected a number > 0, got {value!r}")
@@ -303,7 +319,7 @@ class Designer:
         self.size, self.distance, self.thickness = float(size), float(distance), float(thickness)
         self.receiver = float(size if receiver is None else receiver)
         self.rays, self.dtype, self.device, self.wavelength, self.blur = rays, dtype, device, wavelength, blur
-        self.smoothness, self.grid = smoothness, grid
+        self.smoothness, self.grid, self.refine = smoothness, grid, refine
         H, W = self.target.shape
         self.resolution = (W, H)
         self.generator = torch.Generator().manual_seed(int(seed))
@@ -312,23 +328,39 @@ class Designer:
         else:
             h0 = torch.zeros((grid, grid), dtype=torch.float64)
         self.initial_heights = h0.to(dtype=dtype, device=device)
-        self.heights = self.initial_heights.clone().requires_grad_(True)
-        spacing = self.size / (grid - 1)
+        self.delta = torch.zeros((refine, refine), dtype=dtype, device=device, requires_grad=True)
+        spacing = self.size / (refine - 1)
         self.curvature_scale = self.distance * (self.index - 1.0) / spacing ** 2
         self.scale = H * W  # images in units of their mean pixel value (unit power over H W pixels)
         self.goal = _gaussian_blur(self.target, blur) * self.scale
         self.initial_image = None
         if init == "transport":
             self.initial_image = self.trace(self.initial_heights, initial_rays or rays).image
-        # the height step that moves light by one pixel on the receiver (small angles)
+        # the step of the correction that moves light by one pixel on the receiver (small angles)
         self.pixel_lr = (self.receiver / max(H, W)) * spacing / (self.distance * (self.index - 1.0))
-        if lr is None:  # a step of the heights that moves light by `step_pixels` pixels on the receiver
-            lr = step_pixels * self.pixel_lr
+        if lr is None:  # a step that moves light by `step_pixels` pixels on the receiver
+            lr = (step_pixels or (LR_PIXELS if init == "transport" else FLAT_LR_PIXELS)) * self.pixel_lr
         self.lr, self.steps, self.average = float(lr), steps, average
-        self.optimizer = torch.optim.Adam([self.heights], lr=self.lr)
-        self.averaged = self.heights.detach().clone()
+        self.optimizer = torch.optim.Adam([self.delta], lr=self.lr)
+        self.averaged = self.delta.detach().clone()
         self.losses = []
         self.image = self.initial_image
+
+    def face(self, delta):
+        """The face's control heights `[grid, grid]`: the start plus the correction `delta`
+        (bilinear between the correction's nodes; both grids span the same square),
+        shifted so that the lowest node of the extended net is at z = 0 (the slab stays
+        closed). Differentiable with respect to `delta`."""
+        if delta.shape[0] != self.grid:
+            delta = torch.nn.functional.interpolate(delta[None, None], size=(self.grid, self.grid), mode="bilinear",
+                                                    align_corners=True)[0, 0]
+        heights = self.initial_heights + delta
+        return heights - extend(heights.detach()).min()
+
+    @property
+    def heights(self):
+        """The face of the current correction (detached)."""
+        return self.face(self.delta.detach())
 
     def trace(self, heights, rays, scene=None):
         """An independent trace (no gradients) of `heights` (or their `scene`, made by
@@ -342,37 +374,37 @@ class Designer:
 
     def step(self):
         """One Adam step on fresh jittered rays; returns its loss."""
-        heights = self.heights
+        delta = self.delta
         if self.steps:  # cosine decay to a tenth over the planned steps: the last steps average the ray noise out
             done = min(len(self.losses) / max(self.steps - 1, 1), 1.0)
             for group in self.optimizer.param_groups:
                 group["lr"] = self.lr * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * done)))
         self.optimizer.zero_grad(set_to_none=True)
-        _, scene = make_scene(heights, self.size, self.distance, self.thickness, self.material, self.resolution,
-                              self.receiver)
+        _, scene = make_scene(self.face(delta), self.size, self.distance, self.thickness, self.material,
+                              self.resolution, self.receiver)
         batch = design_rays(self.rays, self.size, self.thickness, self.dtype, self.device, self.generator,
                             self.wavelength)
         image = trace(scene, rays=batch, dtype=self.dtype).image
         data = ((_gaussian_blur(image, self.blur) * self.scale - self.goal) ** 2).mean()
-        d2x = heights[:, 2:] - 2 * heights[:, 1:-1] + heights[:, :-2]
-        d2y = heights[2:] - 2 * heights[1:-1] + heights[:-2]
+        d2x = delta[:, 2:] - 2 * delta[:, 1:-1] + delta[:, :-2]
+        d2y = delta[2:] - 2 * delta[1:-1] + delta[:-2]
         smooth = ((d2x * self.curvature_scale) ** 2).mean() + ((d2y * self.curvature_scale) ** 2).mean()
         loss = data + self.smoothness * smooth
         loss.backward()
         self.optimizer.step()
-        with torch.no_grad():  # the lowest node of the extended net stays at z = 0: the slab stays closed
-            heights -= extend(heights).min()
-            # the design is the running average of the iterates (Polyak-Ruppert, exponential)
-            self.averaged.mul_(self.average).add_(heights, alpha=1.0 - self.average)
-            self.averaged -= extend(self.averaged).min()
+        with torch.no_grad():
+            # the design is the running average of the iterates (Polyak-Ruppert, exponential,
+            # bias-corrected as Adam's moments are: the start does not linger in it)
+            k = len(self.losses) + 1
+            self.averaged.add_(delta - self.averaged, alpha=(1.0 - self.average) / (1.0 - self.average ** k))
         self.image = image.detach()
         self.losses.append(float(loss.detach()))
         return self.losses[-1]
 
     def finish(self, final_rays=None):
-        """The `Design` of the current heights, its image an independent trace with `final_rays`
-        (default: the rays per step) fresh rays."""
-        final = (self.averaged if self.losses else self.heights).detach().clone()
+        """The `Design` of the averaged correction, its image an independent trace with
+        `final_rays` (default: the rays per step) fresh rays."""
+        final = self.face(self.averaged if self.losses else self.delta.detach()).detach().clone()
         surface, scene = make_scene(final, self.size, self.distance, self.thickness, self.material, self.resolution,
                                     self.receiver)
         result = self.trace(final, final_rays or self.rays, scene)
@@ -381,38 +413,40 @@ class Designer:
 
 
 def default_grid(shape):
-    """Control heights per side for a target of `shape` `[H, W]`: one per pixel of the longer
-    side, at least 8 and at most MAX_DEFAULT_GRID (the surface can draw what the target shows)."""
-    return int(min(max(max(shape), 8), MAX_DEFAULT_GRID))
+    """Control heights per side of the face for a target of `shape` `[H, W]`: FACE_PER_PIXEL
+    per pixel of the longer side, at least 8 and at most MAX_DEFAULT_GRID (module notes)."""
+    return int(min(max(FACE_PER_PIXEL * max(shape), 8), MAX_DEFAULT_GRID))
 
 
-def design(target, size=50.0, distance=300.0, grid=None, glass="N-BK7", thickness=5.0, rays=400_000, steps=150,
+def design(target, size=50.0, distance=300.0, grid=None, glass="N-BK7", thickness=5.0, rays=1_000_000, steps=24,
            lr=None, smoothness=1e-4, seed=0, init="transport", progress=None, dtype=torch.float64, receiver=None,
-           blur=BLUR_SIGMA, wavelength=D_LINE, final_rays=None, device="cpu"):
+           blur=BLUR_SIGMA, wavelength=D_LINE, final_rays=None, device="cpu", refine=None, step_pixels=None):
     """Design a caustic slab whose exit face draws `target` (module notes for geometry and method).
 
     target: `[H, W]` luminance >= 0 (tensor or array; row 0 the +y edge), normalised to the
     beam's unit power. size: the lens's (and beam's) square side, mm. distance: exit face
-    to receiver, mm. grid: control heights per side (default `default_grid`: one per target
-    pixel, at most 256). glass: a glass name (core.materials)
-    or a material. thickness: the slab's thinnest, mm (the entry face lies
+    to receiver, mm. grid: control heights per side of the face (default `default_grid`:
+    8 per target pixel, at most 2048). refine: control heights per side of Adam's
+    correction (default: one per target pixel, at most `grid`). glass: a glass name
+    (core.materials) or a material. thickness: the slab's thinnest, mm (the entry face lies
     `thickness` below the lowest control height, which is kept at z = 0). rays: rays per
     step (stratified, jittered, fresh each step). steps: Adam steps (0: stage 1 only).
-    lr: Adam's step (mm; default: the step that moves light by `step_pixels` = 0.1 of a
-    receiver pixel, in the small-angle approximation), decayed by a cosine to a tenth over
-    the `steps`; the design is the running average of the iterates (weight `average` = 0.9
-    on the past). smoothness: weight of the curvature term. seed: the random seed.
-    init: "transport" (stage 1) or "flat". progress(step, steps, loss): called after each
-    step. dtype: the trace's dtype. receiver: the receiver's side (default `size`). blur:
-    the loss's Gaussian sigma in pixels. wavelength: the design wavelength, nm.
-    final_rays: rays of the independent final trace (default `rays`). device: where the
-    traces run (stage 1 runs on the CPU).
+    lr: Adam's step (mm; default: the step that moves light by `step_pixels` of a receiver
+    pixel in the small-angle approximation: 0.02 from the transport start, 0.1 from a flat
+    face), decayed by a cosine to a tenth over the `steps`; the design is the running
+    average of the iterates (weight `average` = 0.9 on the past). smoothness: weight of
+    the correction's curvature term. seed: the random seed. init: "transport" (stage 1) or
+    "flat". progress(step, steps, loss): called after each step. dtype: the trace's dtype.
+    receiver: the receiver's side (default `size`). blur: the loss's Gaussian sigma in
+    pixels. wavelength: the design wavelength, nm. final_rays: rays of the independent
+    final trace (default `rays`). device: where the traces run (stage 1 runs on the CPU).
     Returns a `Design`. `Designer` is the same, one step at a time.
     """
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
         raise ValueError(f"steps: expected an integer >= 0, got {steps!r}")
     designer = Designer(target, size, distance, grid, glass, thickness, rays, lr, smoothness, seed, init, dtype,
-                        receiver, blur, wavelength, device, initial_rays=final_rays, steps=steps)
+                        receiver, blur, wavelength, device, initial_rays=final_rays, steps=steps,
+                        step_pixels=step_pixels, refine=refine)
     for step in range(steps):
         loss = designer.step()
         if progress is not None:

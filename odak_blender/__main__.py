@@ -39,7 +39,7 @@ def _caustic(args):
     try:
         run(args.target, out=args.out, size=args.size, steps=args.steps, rays=args.rays, grid=args.grid,
             lens_size=args.lens_size, distance=args.distance, glass=args.glass, thickness=args.thickness, seed=args.seed,
-            init=args.init, step_pixels=args.step, exit_on_interrupt=True)
+            init=args.init, step_pixels=args.step, refine=args.refine, exit_on_interrupt=True)
     except (TargetError, OutputError, ValueError) as error:
         sys.stderr.write(f"error: {error}\n")
         return 1
@@ -270,11 +270,13 @@ def parser():
     caustic.add_argument("--targets", action="store_true", help="list the built-in targets")
     caustic.add_argument("--out", default="caustic", help="output folder (default: caustic)")
     caustic.add_argument("--size", type=lambda t: _integer(t, 8), default=256, help="the target's and receiver's pixels per side (default 256)")
-    caustic.add_argument("--steps", type=_non_negative, default=150, help="Adam steps (default 150; 0: the transport start only)")
-    caustic.add_argument("--rays", type=_positive, default=400_000,
-                         help="rays per step (default 400,000; the check re-traces with 4x as many)")
+    caustic.add_argument("--steps", type=_non_negative, default=24, help="Adam steps (default 24; 0: the transport start only)")
+    caustic.add_argument("--rays", type=_positive, default=1_000_000,
+                         help="rays per step (default 1,000,000; the check re-traces with 4x as many)")
     caustic.add_argument("--grid", type=lambda t: _integer(t, 4), default=None,
-                         help="control heights per side (default: --size, at most 256)")
+                         help="the face's control heights per side (default: 8 per pixel of --size, at most 2048)")
+    caustic.add_argument("--refine", type=lambda t: _integer(t, 4), default=None,
+                         help="control heights per side of Adam's correction (default: --size, at most --grid)")
     caustic.add_argument("--lens-size", type=_number, default=50.0, dest="lens_size", help="the slab's square side, mm (default 50)")
     caustic.add_argument("--distance", type=_number, default=300.0, help="exit face to receiver, mm (default 300)")
     caustic.add_argument("--thickness", type=_number, default=5.0, help="the slab's thinnest, mm (default 5)")
@@ -283,7 +285,8 @@ def parser():
     caustic.add_argument("--init", choices=("transport", "flat"), default="transport",
                          help="the start: the optimal transport map (default) or a flat face (for comparison)")
     caustic.add_argument("--step", type=_number, default=None,
-                         help="Adam's step, in receiver pixels of light moved per step (default 0.1, decayed to a tenth)")
+                         help="Adam's step, in receiver pixels of light moved per step (default 0.02 from the transport "
+                              "start, 0.1 from a flat face; decayed to a tenth)")
     caustic.set_defaults(run=_caustic)
     from .addon_build import add_subcommand  # `addon build`: the Blender extension zip (no torch needed)
     add_subcommand(commands)

@@ -202,9 +202,9 @@ def convergence_png(path, losses, ssims, checked=None, start=None):
     write_atomic(path, data.getvalue())
 
 
-def run(target, out="caustic", size=256, steps=150, rays=400_000, grid=None, lens_size=50.0, distance=300.0,
+def run(target, out="caustic", size=256, steps=24, rays=1_000_000, grid=None, lens_size=50.0, distance=300.0,
         glass="N-BK7", thickness=5.0, seed=0, init="transport", quiet=False, exit_on_interrupt=False, blend=True,
-        step_pixels=None):
+        step_pixels=None, refine=None):
     """Design, then write the outputs (module notes); returns the summary dict."""
     from core import caustic
 
@@ -218,7 +218,7 @@ def run(target, out="caustic", size=256, steps=150, rays=400_000, grid=None, len
             clock = time.perf_counter()
             designer = caustic.Designer(picture, size=lens_size, distance=distance, grid=grid, glass=glass,
                                         thickness=thickness, rays=rays, seed=seed, init=init, steps=steps,
-                                        **({} if step_pixels is None else {"step_pixels": step_pixels}))
+                                        step_pixels=step_pixels, refine=refine)
             ssims = []
             start = None if designer.initial_image is None else figures(designer.initial_image.cpu().numpy(),
                                                                         picture)["ssim"]
@@ -258,6 +258,7 @@ def run(target, out="caustic", size=256, steps=150, rays=400_000, grid=None, len
                 write_blend(outputs.path("caustic.toml"), checked, outputs.path("scene.blend"))
             slope_x, slope_y = np.gradient(heights, lens_size / (grid - 1))
             summary = {"target": str(target), "size_px": size, "steps": steps, "rays_per_step": rays, "grid": grid,
+                       "refine": designer.refine,
                        "init": init, "step_pixels": designer.lr / designer.pixel_lr,
                        "lens_size_mm": lens_size, "distance_mm": distance, "glass": glass,
                        "seconds": time.perf_counter() - clock, "design_seconds": design_seconds,

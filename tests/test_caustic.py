@@ -1,4 +1,5 @@
-"""Caustic design (core.caustic): the transport initialisation's parts against closed forms,
+"""Caustic design (core.caustic): the transport start's parts against closed forms (the map and
+its potential, smooth and creased), the crease's dark gap on a traced image,
 a designed caustic of a bright square checked on an independent trace with fresh rays, the
 power balance of the lens and receiver, and the gradients of a traced image with respect
 to the control heights against central finite differences (float64)."""
@@ -7,8 +8,8 @@ import math
 import pytest
 import torch
 
-from core.caustic import (D_LINE, design, design_rays, image_figures, integrate_gradient, make_scene,
-                          transport_map)
+from core.caustic import (D_LINE, design, design_rays, image_figures, make_scene, transport_map,
+                          transport_potential)
 from core.materials import glass
 from core.scene import trace
 
@@ -23,18 +24,76 @@ def square_target():
     return t
 
 
-def test_integrate_gradient_recovers_a_quadratic():
-    """h = a x^2 + b x y + c y^2 on a 9 x 7 grid of unequal spacings: its gradient at the
-    nodes integrates back to h up to a constant, to rounding (the midpoint average of a
-    quadratic's derivative is its exact difference quotient)."""
-    nx, ny, sx, sy = 9, 7, 0.5, 0.7
-    x = (torch.arange(nx, dtype=F64) - 4) * sx
-    y = (torch.arange(ny, dtype=F64) - 3) * sy
-    Y, X = torch.meshgrid(y, x, indexing="ij")
-    h = 0.3 * X ** 2 - 0.2 * X * Y + 0.1 * Y ** 2
-    gx, gy = 0.6 * X - 0.2 * Y, -0.2 * X + 0.2 * Y
-    out = integrate_gradient(gx, gy, (sx, sy))
-    assert float(((out - out.mean()) - (h - h.mean())).abs().max()) <= 1e-12
+def test_transport_potential_of_two_squares_is_the_affine_brenier_potential():
+    """The beam over a 50 mm square onto a uniform 20 mm square centred at (5, -3) mm of a
+    60 mm receiver: the Brenier map is x -> (5, -3) + 0.4 x, so the potential, whose
+    gradient is x - T(x), is f = 0.3 |x|^2 - 5 x + 3 y up to a constant (closed form). The
+    light's displacement -grad f, by central differences of f at the nodes of a 65 x 65
+    face, meets T(x) - x within a cell of the receiver's grid over the inner 80 % (the
+    tempered blur pulls the outermost cells inwards), and to a fifth of a cell in the mean."""
+    n = 128
+    c = ((torch.arange(n, dtype=F64) + 0.5) / n - 0.5) * 60.0
+    Y, X = torch.meshgrid(-c, c, indexing="ij")
+    target = ((X - 5).abs() < 10) & ((Y + 3).abs() < 10)
+    f = transport_potential(target.to(F64), 50.0, 65, 60.0, resolution=64)
+    assert f.shape == (65, 65)
+    nodes = torch.linspace(-25.0, 25.0, 65, dtype=F64)
+    spacing = float(nodes[1] - nodes[0])
+    fy, fx = torch.gradient(f, spacing=(spacing, spacing))  # rows along y (rising), columns along x
+    y, x = nodes.view(-1, 1), nodes.view(1, -1)
+    ex, ey = 5 + 0.4 * x - x, -3 + 0.4 * y - y  # T(x) - x
+    inner = (slice(7, -7), slice(7, -7))
+    pixel = 60.0 / 64
+    for got, want in ((-fx, ex.expand(65, 65)), (-fy, ey.expand(65, 65))):
+        error = (got - want)[inner].abs()
+        assert float(error.max()) < pixel and float(error.mean()) < 0.2 * pixel
+
+
+def two_bars(m=64):
+    """A 50 mm receiver, m x m pixels: bright columns for |x| in (10, 20) mm, black elsewhere."""
+    c = ((torch.arange(m, dtype=F64) + 0.5) / m - 0.5) * 50.0
+    return (((c.abs() > 10) & (c.abs() < 20)).to(F64)).view(1, -1).expand(m, m).clone()
+
+
+def test_transport_potential_is_creased_where_the_map_jumps():
+    """Two bright bars with a black gap between them: the beam's left half must go to the
+    left bar and its right half to the right one (the 1-D monotone map, closed form:
+    T(x) = -10 + 0.4 x for x < 0, 10 + 0.4 x for x > 0), so the map jumps by 20 mm at x = 0
+    and the potential f = 0.3 x^2 - 10 |x| has a crease there. On a face of 512 nodes
+    (0.1 mm apart, x = 0 halfway between two; the transport's cells are 0.78 mm) the displacement between neighbouring
+    nodes, by forward differences of f, sends light into the gap (|T| < 9.2 mm, a cell
+    short of the bars) from the one interval that holds x = 0 and from no other, and meets
+    the closed form within a receiver cell away from the bars' outer ends."""
+    f = transport_potential(two_bars(), 50.0, 512, resolution=64)
+    nodes = torch.linspace(-25.0, 25.0, 512, dtype=F64)
+    spacing = float(nodes[1] - nodes[0])
+    mid = 0.5 * (nodes[1:] + nodes[:-1])  # the intervals' midpoints along x
+    T = mid - (f[:, 1:] - f[:, :-1]) / spacing  # [512 rows, 511 intervals]
+    cell = 50.0 / 64
+    in_gap = (T.abs() < 10 - cell).any(0)
+    assert int(in_gap.sum()) == 1 and float(mid[in_gap].abs().max()) < spacing
+    want = torch.where(mid < 0, -10 + 0.4 * mid, 10 + 0.4 * mid)
+    away = (mid.abs() > spacing) & (mid.abs() < 22)
+    assert float((T - want)[:, away].abs().max()) < cell
+
+
+def test_a_creased_face_leaves_the_gap_dark():
+    """The transport start alone (no Adam steps) for the two bars, traced with fresh rays
+    through the real refraction: on the default face (8 control heights per target pixel)
+    under 0.6 % of the light lands in the gap (a pixel in from each side; 0.40 % measured),
+    and more than 4 times that on a face of one control height per pixel (3.2 %): the
+    B-spline rounds the crease over about two control cells, and the light of that strip
+    is swept across the gap, so the spill falls as 1 / grid."""
+    fine = design(two_bars(), rays=65536, steps=0, seed=3)
+    coarse = design(two_bars(), grid=64, rays=65536, steps=0, seed=3)
+    assert fine.heights.shape == (512, 512) and coarse.heights.shape == (64, 64)
+    c = ((torch.arange(64, dtype=F64) + 0.5) / 64 - 0.5) * 50.0
+    gap = c.abs() < 10 - 50.0 / 64
+
+    def dark(d):
+        return float(d.image[:, gap].sum() / d.image.sum())
+
+    assert dark(fine) < 0.006 and dark(coarse) > 4 * dark(fine), (dark(fine), dark(coarse))
 
 
 def test_transport_map_between_two_squares_is_the_affine_brenier_map():
@@ -156,4 +215,6 @@ def test_bad_input_names_the_argument():
         design(torch.ones(8, 8), steps=0, grid=8, init="random")
     with pytest.raises(ValueError, match="grid"):
         design(torch.ones(8, 8), steps=0, grid=3)
+    with pytest.raises(ValueError, match="refine"):
+        design(torch.ones(8, 8), steps=0, grid=8, refine=9)
     assert D_LINE > 0
