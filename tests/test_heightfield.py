@@ -443,6 +443,34 @@ def test_gradients_are_nan_free_with_misses():
     assert float(P.grad.abs().max()) > 0
 
 
+def test_heights_gradient_is_the_same_by_cell_sums_and_by_ray_scatter():
+    """The backward pass sums the rays' gradients per cell first where there are at least
+    twice as many rays as cells, and scatters each ray's onto its 16 nodes otherwise: 400
+    rays on a 6 x 6 grid (25 cells) in one call against the same rays 8 at a time give the
+    same gradient to 1e-12 (relative to its largest entry); both are checked against
+    finite differences elsewhere (test_gradcheck_t_points_and_normals: few rays;
+    tests/test_caustic.py's image gradients: many)."""
+    P = small_case()
+    rng = np.random.default_rng(19)
+    m = 400
+    o = np.stack((rng.uniform(-0.45, 0.45, m), rng.uniform(-0.45, 0.45, m), np.full(m, 1.0)), 1)
+    d = random_directions(rng, m, rng.uniform(0, 30, m), [0.0, 0.0, -1.0])
+    o, d = torch.tensor(o), torch.tensor(d)
+
+    def grad(batch):
+        heights = P.detach().clone().requires_grad_(True)
+        surface = Heightfield(heights, (1.0, 1.0))
+        for start in range(0, m, batch):
+            hit = surface.intersect(Rays(o[start:start + batch], d[start:start + batch]))
+            keep = hit.mask.unsqueeze(-1)
+            (torch.where(hit.mask, hit.t, 0.0).sum() + torch.where(keep, hit.normal, 0.0)[:, :2].sum()).backward()
+        return heights.grad
+
+    together, apart = grad(m), grad(8)
+    assert float(together.abs().max()) > 0
+    assert float((together - apart).abs().max()) <= 1e-12 * float(together.abs().max())
+
+
 def test_height_gradcheck():
     P = small_case()
     x = torch.tensor([-0.5, -0.21, 0.0, 0.33, 0.5], dtype=F64, requires_grad=True)

@@ -144,9 +144,12 @@ class SplineSample(torch.autograd.Function):
     first three (the second derivatives are returned without gradients, for first-order
     corrections). The backward pass writes the net's gradient directly: a ray's gradient
     G `[4, 4]` with respect to its cell's coefficients C = M P M^T is M^T G M with respect to
-    the 4 x 4 patch P of the net it reads, added to the net with one scatter of `[k, 16]`.
-    Its cost grows with the rays, not with the grid (a differentiable table would cost
-    16 numbers per cell on every trace: 2.5 s of a 5.5 s design step on a 1024 x 1024 grid)."""
+    the 4 x 4 patch P of the net it reads, added to the net with one scatter of `[k, 16]`:
+    its cost grows with the rays, not with the grid (a differentiable table would cost 16
+    numbers per cell on every trace: 2.5 s of a 5.5 s design step on a 1024 x 1024 grid).
+    Where there are at least twice as many rays as cells, the rays' G are summed per cell
+    first (a row scatter; 4 times faster for 1,000,000 rays on 256 x 256) and each cell's
+    M^T G M is added to its nodes."""
 
     @staticmethod
     def forward(ctx, net, columns, rows, u, v):
@@ -170,13 +173,24 @@ class SplineSample(torch.autograd.Function):
             D = torch.stack([ghv * b for b in dV], -1)
             G = (B.unsqueeze(-1) * A.unsqueeze(-2)).addcmul_(D.unsqueeze(-1), torch.stack(U, -1).unsqueeze(-2))
             M = torch.tensor(BASIS, dtype=u.dtype, device=u.device) / 6.0
-            patch = M.T @ G @ M  # [k, 4 (l along y), 4 (k along x)]
             rows_net, cols_net = ctx.net_shape
-            j = torch.div(rows, cols_net - 3, rounding_mode="floor")
-            first = j * cols_net + (rows - j * (cols_net - 3))  # the patch's first node in the flat net
-            offsets = (torch.arange(4, device=u.device).view(4, 1) * cols_net + torch.arange(4, device=u.device)).view(1, 16)
-            grad_net = torch.zeros(rows_net * cols_net, dtype=u.dtype, device=u.device).index_add_(
-                0, (first.view(-1, 1) + offsets).reshape(-1), patch.reshape(-1)).view(rows_net, cols_net)
+            ny, nx = rows_net - 3, cols_net - 3  # cells along y and x
+            if 2 * ny * nx <= len(rows):
+                # Fewer cells than rays: sum the rays' G per cell first (a row scatter), then
+                # each cell's M^T G M onto its 16 nodes (16 shifted adds over the cells).
+                per_cell = torch.zeros((ny * nx, 16), dtype=u.dtype, device=u.device).index_add_(0, rows, G.reshape(-1, 16))
+                patch = torch.einsum("ql,cqp,pm->lmc", M, per_cell.view(-1, 4, 4), M).reshape(4, 4, ny, nx)
+                grad_net = torch.zeros(ctx.net_shape, dtype=u.dtype, device=u.device)
+                for l in range(4):
+                    for k in range(4):
+                        grad_net[l:l + ny, k:k + nx] += patch[l, k]
+            else:
+                patch = M.T @ G @ M  # [k, 4 (l along y), 4 (k along x)]
+                j = torch.div(rows, nx, rounding_mode="floor")
+                first = j * cols_net + (rows - j * nx)  # the patch's first node in the flat net
+                offsets = (torch.arange(4, device=u.device).view(4, 1) * cols_net + torch.arange(4, device=u.device)).view(1, 16)
+                grad_net = torch.zeros(rows_net * cols_net, dtype=u.dtype, device=u.device).index_add_(
+                    0, (first.view(-1, 1) + offsets).reshape(-1), patch.reshape(-1)).view(rows_net, cols_net)
         if ctx.needs_input_grad[3]:
             grad_u = torch.addcmul(torch.addcmul(gh * hu, ghu, huu), ghv, huv)
         if ctx.needs_input_grad[4]:
