@@ -1,9 +1,9 @@
 """The README's caustic figure: the target, the caustic (the command's independent re-trace)
 and the Blender render of the designed system, side by side.
 
-    python -m odak_blender caustic camera --out caustic
+    python -m odak_blender caustic horse --out caustic
     python -m odak_blender render caustic/caustic.toml --out caustic/render
-    python benchmarks/caustic_figure.py caustic docs/caustic_camera.png
+    python benchmarks/caustic_figure.py caustic docs/caustic.png
 """
 import os
 import sys
