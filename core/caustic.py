@@ -31,10 +31,10 @@ refinement of the surface against the simulated light):
    not convex (a black silhouette on white), the map must jump, and f has a crease there,
    a jump of its slope over a width of about eps / |jump|, far below a cell. A C2 spline
    rounds a crease over about two control cells, and the light of that strip is swept
-   across the black. On the horse's transport start, the black keeps 2.2 % of the white's
-   level with one control height per pixel, 0.56 % with 4 and 0.30 % with 8 (the first
-   version's design, a map on the transport's 128 grid interpolated and integrated by a
-   Poisson solve, kept 2.7 %).
+   across the black. On the horse's transport start, the black keeps 2.1 % of the white's
+   level with one control height per pixel, 1.1 % with 2, 0.56 % with 4 and 0.30 % with
+   8 (the first version's design, a map on the transport's 128 grid interpolated and
+   integrated by a Poisson solve, kept 2.7 %).
 2. Adam on a correction of the heights through the real refracting trace
    (`core.tracer.trace` with gradients, Snell's law at the exact spline normals, no
    small-angle assumption): a `refine` x `refine` grid (one per target pixel), added
