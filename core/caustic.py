@@ -161,8 +161,8 @@ def _sinkhorn(target, size, receiver, resolution, iterations=8, shrink=0.5):
     (the "convolutional" form of Solomon et al. 2015). Coarse to fine: from 32 x 32 up to
     `resolution` (the target averaged over cells), the potentials carried up bilinearly and
     eps halved `iterations` sweeps at a time (eps scaling, Schmitzer 2019) from (side / 2)^2
-    down to a quarter of a finest cell squared. Returns `(f, g, log_nu, eps, m)`: the duals
-    on the source and target grids, the target's log weights and the last eps."""
+    down to a quarter of a finest cell squared. Returns `(g, log_nu, eps, m)`: the target's
+    dual and log weights on its m x m grid and the last eps."""
     target = torch.as_tensor(target, dtype=torch.float64).cpu()
     H, W = target.shape
     finest = max(min(int(resolution), H, W), 2)
@@ -192,8 +192,7 @@ def _sinkhorn(target, size, receiver, resolution, iterations=8, shrink=0.5):
             if eps <= last:
                 break
             eps = max(eps * shrink, last)
-    f = _soft_min(g, log_nu, cost_rows, cost_columns, eps)
-    return f, g, log_nu, eps, scales[-1]
+    return g, log_nu, eps, scales[-1]
 
 
 def transport_map(target, size, receiver=None, resolution=TRANSPORT_RESOLUTION, iterations=8, shrink=0.5):
@@ -204,8 +203,9 @@ def transport_map(target, size, receiver=None, resolution=TRANSPORT_RESOLUTION, 
     centres along either axis (mm, rising; row r of the source grid lies at y = x[r]) and
     the map's receiver coordinates `[m, m]` (mm) of every source cell."""
     receiver = size if receiver is None else receiver
-    f, g, log_nu, eps, m = _sinkhorn(target, size, receiver, resolution, iterations, shrink)
+    g, log_nu, eps, m = _sinkhorn(target, size, receiver, resolution, iterations, shrink)
     x, yx, cost_rows, cost_columns = _grid_cost(size, receiver, m)
+    f = _soft_min(g, log_nu, cost_rows, cost_columns, eps)  # the source's dual, consistent with g
     a = g / eps + log_nu
 
     def moment(row_weight, column_weight):  # sum_j pi_ij w_j / mu_i for positive separable weights w
@@ -230,7 +230,7 @@ def transport_potential(target, size, grid, receiver=None, resolution=TRANSPORT_
     e / |jump| wide: far below a cell), which a map sampled on the transport's own grid and
     interpolated is not (module notes)."""
     receiver = size if receiver is None else receiver
-    _, g, log_nu, eps, m = _sinkhorn(target, size, receiver, resolution)
+    g, log_nu, eps, m = _sinkhorn(target, size, receiver, resolution)
     e = eps * float(temper)
     nodes = torch.linspace(-size / 2, size / 2, int(grid), dtype=torch.float64)
     _, _, cost_rows, cost_columns = _grid_cost(size, receiver, m, nodes)

@@ -19,11 +19,11 @@ u, v in [0, 1], cell (j, i) is
     h(u, v) = sum_kl P[j-1+l, i-1+k] B_k(u) B_l(v),  B = ((1-u)^3, 3u^3 - 6u^2 + 4, -3u^3 + 3u^2 + 3u + 1, u^3) / 6
 
 (de Boor, A Practical Guide to Splines, 1978). Per cell the 16 coefficients of its bicubic
-polynomial, C = M P M^T for the 4 x 4 basis matrix M, are computed differentiably from
-the heights on each trace (`spline_table`); an evaluation is then a gather of 16 numbers
-and Horner's rule, and gradients reach the heights (`SplineSample`: each ray's gradient
-with respect to its cell's 16 coefficients, M^T G M, scattered onto the 4 x 4 control
-heights its cell reads, in one scatter for all rays).
+polynomial, C = M P M^T for the 4 x 4 basis matrix M, are computed once for a set of
+heights, without gradients (`spline_table`, cached until the heights change); an
+evaluation is then a gather of 16 numbers and Horner's rule, and gradients reach the
+heights directly (`SplineSample`: each ray's gradient G with respect to its cell's 16
+coefficients becomes M^T G M on the 4 x 4 control heights the cell reads).
 
 Intersection of the top, in the project's two phases:
 1. search without gradients: each ray is clipped to the box of the rectangle and the slab
