@@ -3,6 +3,7 @@
 
     python benchmarks/bench_mitsuba.py [--mitsuba-python /tmp/mitsuba-venv/bin/python]
                                        [--threads 1|all] [--rounds 3] [--calls 1] [--quick] [--json FILE]
+                                       [--cases icosphere,render]
 
 Mitsuba runs in its own interpreter (`--mitsuba-python`: a venv with mitsuba 3.9.1, which
 brings drjit 1.5.0; nothing is installed here) as a subprocess that waits for orders on
@@ -205,7 +206,11 @@ def main():
     parser.add_argument("--calls", type=int, default=1, help="calls of each case in a row per round (best kept)")
     parser.add_argument("--quick", action="store_true", help="100,000 icosphere rays, a 200 x 200 render grid")
     parser.add_argument("--json", default=None, help="write the figures to this file")
+    parser.add_argument("--cases", default="icosphere,render", help="which cases, comma-separated: icosphere, render")
     args = parser.parse_args()
+    cases = args.cases.split(",")
+    if not cases or any(c not in ("icosphere", "render") for c in cases):
+        parser.error(f"argument --cases: expected icosphere, render or both comma-separated, got {args.cases!r}")
     if args.threads == "1":
         torch.set_num_threads(1)
     threads = torch.get_num_threads()
@@ -226,8 +231,11 @@ def main():
         else:
             print(f"  (no Mitsuba columns: {args.mitsuba_python} not found)")
     try:
-        made = {"icosphere": icosphere_case(100_000 if args.quick else 1_000_000),
-                "render scene": render_case(200 if args.quick else 500)}
+        made = {}
+        if "icosphere" in cases:
+            made["icosphere"] = icosphere_case(100_000 if args.quick else 1_000_000)
+        if "render" in cases:
+            made["render scene"] = render_case(200 if args.quick else 500)
         fns, meshes = {}, {}
         for name, (v, f, o, d) in made.items():
             files = {}

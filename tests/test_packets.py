@@ -85,6 +85,34 @@ def test_packet_query_matches_embreex_one_ray_query(monkeypatch):
         assert np.all(np.isinf(t[~hit]))
 
 
+@pytest.mark.parametrize("rays", ["camera", "scattered"])
+def test_packets_of_4_8_and_16_rays_give_one_record(monkeypatch, rays):
+    """rtcIntersect4, 8 and 16 on the same scene (whichever this CPU runs natively; the
+    others Embree emulates): the same faces, ties aside, so the same hit records, on
+    camera rays traced together and on scattered rays traced one by one."""
+    v, f = icosphere(4)
+    o, d = camera_rays(120, torch.float32) if rays == "camera" else scattered_rays(15000, torch.float32, seed=5)
+    hits = {}
+    for w in (4, 8, 16):
+        monkeypatch.setattr(packets, "WIDTH", w)
+        mesh = Mesh(v, f)
+        assert mesh.embree().packets.width == w
+        with torch.no_grad():
+            hits[w] = mesh.intersect(Rays(o, d))
+    assert hits[4].mask.any() and not hits[4].mask.all()
+    for w in (8, 16):
+        assert_same_hits(hits[4], hits[w], rtol=1e-6)
+
+
+def test_packet_width_is_the_widest_native_one_or_as_set(monkeypatch):
+    assert packets.width() in (4, 8, 16)
+    monkeypatch.setattr(packets, "WIDTH", 8)
+    assert packets.width() == 8
+    monkeypatch.setattr(packets, "WIDTH", 12)
+    with pytest.raises(ValueError, match=r"packets.WIDTH: expected None, 4, 8 or 16, got 12"):
+        packets.width()
+
+
 def test_a_camera_row_is_coherent_and_a_cone_of_the_same_angle_is_not():
     """`_coherent` on packets made by hand: 16 directions along a line (a row of a
     camera) within 0.08 rad, and 16 scattered in a cone of 0.08 rad; the start points
@@ -99,8 +127,8 @@ def test_a_camera_row_is_coherent_and_a_cone_of_the_same_angle_is_not():
     start = np.zeros((16, 3)) + [0, 0, -3]
 
     def coherent(o, d):
-        ray, iray, valid, _ = K._buffers()
-        return K._load_packet(ray, iray, valid, o.astype(np.float32), d.astype(np.float32), 0, 16, 0.0, 0.0, limits)
+        ray, iray, valid, _ = K._buffers(16)
+        return K._load_packet(ray, iray, valid, 16, o.astype(np.float32), d.astype(np.float32), 0, 16, 0.0, 0.0, limits)
     assert coherent(start, row)
     assert not coherent(start, cone)
     spread = start + np.stack((np.zeros(16), np.linspace(0, 1, 16), np.zeros(16)), 1) * 0.05 * scene.extent

@@ -1,36 +1,53 @@
 """The compiled half of `core.accel.packets` (numba): imported by `packets._load` only
 when a mesh is first searched with Embree, so that `import core` never pays for numba.
 See `core.accel.packets` for what each loop is for."""
+from types import SimpleNamespace
+
 import numba
 import numpy as np
 from numba import types as _nt
 
-from .packets import WIDTH, _FLAGS, _GEOM, _ID, _INVALID, _MASK, _PRIM, _TFAR, _WORDS
+from .packets import _FLAGS, _GEOM, _ID, _INVALID, _MASK, _PRIM, _TFAR, _WORDS
 
 _P = _nt.uintp
-# `_fused` queries this many rays, then computes their hit records (a multiple of WIDTH;
-# a constant of this file, so that numba's cache of the loops follows it)
+# `_fused` queries this many rays, then computes their hit records (a multiple of every
+# packet width; a constant of this file, so that numba's cache of the loops follows it)
 FUSED_CHUNK = 4096
 # Resolved by name in the library that packets._load loaded for LLVM.
+_rtc_intersect4 = _nt.ExternalFunction("rtcIntersect4", _nt.void(_P, _P, _P, _P))
+_rtc_intersect8 = _nt.ExternalFunction("rtcIntersect8", _nt.void(_P, _P, _P, _P))
 _rtc_intersect16 = _nt.ExternalFunction("rtcIntersect16", _nt.void(_P, _P, _P, _P))
 
 
 @numba.njit(nogil=True, cache=True)
-def _buffers():
-    raw = np.zeros(WIDTH * _WORDS + 16, np.float32)
-    off = ((64 - raw.ctypes.data % 64) % 64) // 4  # RTCRayHit16 is 64-byte aligned
-    ray = raw[off:off + WIDTH * _WORDS]
+def _buffers(width):
+    """A packet of `width` rays (RTCRayHit4, 8 or 16, 64-byte aligned: 16, 32 and 64 are
+    required), as floats and as words, its valid mask and Embree's query arguments."""
+    raw = np.zeros(width * _WORDS + 16, np.float32)
+    off = ((64 - raw.ctypes.data % 64) % 64) // 4
+    ray = raw[off:off + width * _WORDS]
     args = np.zeros(8, np.uint32)  # RTCIntersectArguments: flags, feature mask, 3 null pointers
     args[0] = 1 << 16  # RTC_RAY_QUERY_FLAG_COHERENT
     args[1] = 0xFFFFFFFF  # RTC_FEATURE_FLAG_ALL
-    return ray, ray.view(np.uint32), np.zeros(WIDTH, np.int32), args
+    return ray, ray.view(np.uint32), np.zeros(width, np.int32), args
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _load_packet(ray, iray, valid, origin, direction, lo, n, jitter, scale, limits):
-    """Fill the packet with rays lo..lo+n (moved sideways by `jitter`); whether it is
-    coherent (`_coherent`)."""
-    for k in range(WIDTH):
+def _intersect(width, valid, scene, ray, args):
+    """rtcIntersect4, 8 or 16 (`width`) on the packet; `args` 0: Embree's defaults."""
+    if width == 16:
+        _rtc_intersect16(valid.ctypes.data, scene, ray.ctypes.data, args)
+    elif width == 8:
+        _rtc_intersect8(valid.ctypes.data, scene, ray.ctypes.data, args)
+    else:
+        _rtc_intersect4(valid.ctypes.data, scene, ray.ctypes.data, args)
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _load_packet(ray, iray, valid, width, origin, direction, lo, n, jitter, scale, limits):
+    """Fill the packet of `width` rays with rays lo..lo+n (moved sideways by `jitter`);
+    whether it is coherent (`_coherent`)."""
+    for k in range(width):
         if k >= n:
             valid[k] = 0
             continue
@@ -48,19 +65,19 @@ def _load_packet(ray, iray, valid, origin, direction, lo, n, jitter, scale, limi
             else:
                 ox -= shift * np.float32(0.6)
                 oz += shift * np.float32(0.8)
-        ray[k], ray[WIDTH + k], ray[2 * WIDTH + k], ray[3 * WIDTH + k] = ox, oy, oz, 0.0
-        ray[4 * WIDTH + k], ray[5 * WIDTH + k], ray[6 * WIDTH + k], ray[7 * WIDTH + k] = dx, dy, dz, 0.0
-        ray[_TFAR * WIDTH + k] = np.inf
-        iray[_MASK * WIDTH + k] = _INVALID
-        iray[_ID * WIDTH + k] = 0
-        iray[_FLAGS * WIDTH + k] = 0
-        iray[_GEOM * WIDTH + k] = _INVALID
+        ray[k], ray[width + k], ray[2 * width + k], ray[3 * width + k] = ox, oy, oz, 0.0
+        ray[4 * width + k], ray[5 * width + k], ray[6 * width + k], ray[7 * width + k] = dx, dy, dz, 0.0
+        ray[_TFAR * width + k] = np.inf
+        iray[_MASK * width + k] = _INVALID
+        iray[_ID * width + k] = 0
+        iray[_FLAGS * width + k] = 0
+        iray[_GEOM * width + k] = _INVALID
         valid[k] = -1
-    return _coherent(ray, n, limits) if limits[4] == 2 else limits[4] == 1
+    return _coherent(ray, width, n, limits) if limits[4] == 2 else limits[4] == 1
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _coherent(ray, n, limits):
+def _coherent(ray, width, n, limits):
     """Whether to trace the packet together: its unit directions and its start points
     (in units of the mesh's size, `limits[3]` its inverse) each lie within
     `limits[0]` / `limits[2]` of the first ray's and within `limits[1]` of the line
@@ -69,8 +86,8 @@ def _coherent(ray, n, limits):
     last = n - 1
     for at, lim, wid, unit in ((4, limits[0], limits[1], True), (0, limits[2], limits[1], False)):
         scale = 1.0 if unit else limits[3]
-        x0, y0, z0 = ray[at * WIDTH], ray[(at + 1) * WIDTH], ray[(at + 2) * WIDTH]
-        x1, y1, z1 = ray[at * WIDTH + last], ray[(at + 1) * WIDTH + last], ray[(at + 2) * WIDTH + last]
+        x0, y0, z0 = ray[at * width], ray[(at + 1) * width], ray[(at + 2) * width]
+        x1, y1, z1 = ray[at * width + last], ray[(at + 1) * width + last], ray[(at + 2) * width + last]
         if unit:
             i0 = 1.0 / np.sqrt(x0 * x0 + y0 * y0 + z0 * z0)
             i1 = 1.0 / np.sqrt(x1 * x1 + y1 * y1 + z1 * z1)
@@ -81,7 +98,7 @@ def _coherent(ray, n, limits):
             return False
         ia = 1.0 / aa if aa > 0 else 0.0
         for k in range(1, last):
-            x, y, z = ray[at * WIDTH + k], ray[(at + 1) * WIDTH + k], ray[(at + 2) * WIDTH + k]
+            x, y, z = ray[at * width + k], ray[(at + 1) * width + k], ray[(at + 2) * width + k]
             if unit:
                 ik = 1.0 / np.sqrt(x * x + y * y + z * z)
                 x, y, z = x * ik, y * ik, z * ik
@@ -94,80 +111,112 @@ def _coherent(ray, n, limits):
     return True
 
 
-@numba.njit(nogil=True, cache=True)
-def _query(scene, origin, direction, order, prim, tfar, want, jitter, scale, limits):
-    ray, iray, valid, args = _buffers()
-    sorted_ = order.shape[0] > 0
-    if sorted_:  # the rays in that order, read once (independent loads overlap)
-        origin, direction = _gather(origin, order), _gather(direction, order)
-    m = origin.shape[0]
-    for lo in range(0, m, WIDTH):
-        n = min(WIDTH, m - lo)
-        coherent = _load_packet(ray, iray, valid, origin, direction, lo, n, jitter, scale, limits)
-        _rtc_intersect16(valid.ctypes.data, scene, ray.ctypes.data, args.ctypes.data if coherent else 0)
-        for k in range(n):
-            r = order[lo + k] if sorted_ else lo + k
-            hit = iray[_GEOM * WIDTH + k] != _INVALID
-            prim[r] = iray[_PRIM * WIDTH + k] if hit else -1
-            if want:
-                tfar[r] = ray[_TFAR * WIDTH + k] if hit else np.inf
+_LOOPS = {}
 
 
-@numba.njit(nogil=True, cache=True)
-def _fused(scene, origin, direction, order, faces, vertices, corners, ulps, margin, scale, jitter, limits,
-           index, t, point, normal, mask, front, status):
-    """Per ray: Embree's face (-1: miss), then on it in the caller's precision the
-    distance t to its plane, the point, the unit normal and the side (front: the ray
-    meets the side the normal points to). A hit clearly inside the face (barycentric
-    weights at least `margin`) and clearly in front of the start is taken; any other
-    is judged by the kernel (`_woop`, on the face's `corners` of `vertices`, with the
-    self-hit bound `ulps`): `status` 0 where the hit stands, else 1 where the kernel
-    rejects it and the ray passes inside the face too near its start (the surface it
-    leaves), 2 where it passes outside (its `mask` false; the caller settles both). A
-    miss: t = inf, point = origin, normal 0, mask and front False, status 0.
-    `faces [F, 16]`: see `face_rows`. `mask` must come all True and `status` all 0:
-    only the rays that differ are written there (one write to memory out of cache
-    fewer per array and ray, where the rays are sorted)."""
-    ray, iray, valid, args = _buffers()
-    sorted_ = order.shape[0] > 0
-    if sorted_:  # the rays in that order, read once (independent loads overlap)
-        origin, direction = _gather(origin, order), _gather(direction, order)
-    m = origin.shape[0]
-    reach_k = margin / (1.0 - margin)
-    found = np.empty(min(m, FUSED_CHUNK), np.int64)
-    # Embree's queries for a run of rays, then the second phase over the run: done
-    # packet by packet, the face rows read between Embree's calls pushed its hierarchy
-    # out of cache (1.15 times the time on 1,000,000 sorted rays and 327,680 faces)
-    for start in range(0, m, FUSED_CHUNK):
-        stop = min(m, start + FUSED_CHUNK)
-        for lo in range(start, stop, WIDTH):
-            n = min(WIDTH, stop - lo)
-            coherent = _load_packet(ray, iray, valid, origin, direction, lo, n, jitter, scale, limits)
-            _rtc_intersect16(valid.ctypes.data, scene, ray.ctypes.data, args.ctypes.data if coherent else 0)
+def for_width(width):
+    """The loops that fill Embree's packets, compiled for packets of `width` rays (4, 8
+    or 16): `query`, `fused`, `coherent_share`. The width is a constant of each (a
+    closure's: numba unrolls the packet loops, 1.1 times faster than with the width an
+    argument, and its cache keeps one entry per width)."""
+    if width not in _LOOPS:
+        _LOOPS[width] = _make_loops(width)
+    return _LOOPS[width]
+
+
+def _make_loops(width):
+
+    @numba.njit(nogil=True, cache=True)
+    def query(scene, origin, direction, order, prim, tfar, want, jitter, scale, limits):
+        ray, iray, valid, args = _buffers(width)
+        sorted_ = order.shape[0] > 0
+        if sorted_:  # the rays in that order, read once (independent loads overlap)
+            origin, direction = _gather(origin, order), _gather(direction, order)
+        m = origin.shape[0]
+        for lo in range(0, m, width):
+            n = min(width, m - lo)
+            coherent = _load_packet(ray, iray, valid, width, origin, direction, lo, n, jitter, scale, limits)
+            _intersect(width, valid, scene, ray, args.ctypes.data if coherent else 0)
             for k in range(n):
-                found[lo - start + k] = iray[_PRIM * WIDTH + k] if iray[_GEOM * WIDTH + k] != _INVALID else -1
-        for j in range(start, stop):
-            r = order[j] if sorted_ else j
-            ox, oy, oz = origin[j, 0], origin[j, 1], origin[j, 2]
-            dx, dy, dz = direction[j, 0], direction[j, 1], direction[j, 2]
-            f = found[j - start]
-            if f < 0:
-                _put_miss(r, ox, oy, oz, index, t, point, normal, mask, front)
-                continue
-            row = faces[f]
-            tt, px, py, pz = _put_hit(r, f, ox, oy, oz, dx, dy, dz, row, index, t, point, normal, mask, front)
-            wx, wy, wz = px - row[0], py - row[1], pz - row[2]
-            u = wx * row[6] + wy * row[7] + wz * row[8]
-            v = wx * row[9] + wy * row[10] + wz * row[11]
-            # clearly in front: see triangles.second_phase (the kernel's self-hit bound)
-            reach = reach_k * (2.0 * max(max(abs(ox), abs(oy)), abs(oz)) + scale)
-            dinf = max(max(abs(dx), abs(dy)), abs(dz))
-            if min(u, v) >= margin and u + v <= 1.0 - margin and tt * dinf > reach:
-                continue
-            hit, near = _woop(ox, oy, oz, dx, dy, dz, vertices, corners[f, 0], corners[f, 1], corners[f, 2], ulps)
-            if not hit:
-                mask[r] = False
-                status[r] = 1 if near else 2
+                r = order[lo + k] if sorted_ else lo + k
+                hit = iray[_GEOM * width + k] != _INVALID
+                prim[r] = iray[_PRIM * width + k] if hit else -1
+                if want:
+                    tfar[r] = ray[_TFAR * width + k] if hit else np.inf
+
+    @numba.njit(nogil=True, cache=True)
+    def fused(scene, origin, direction, order, faces, vertices, corners, ulps, margin, scale, jitter, limits,
+              index, t, point, normal, mask, front, status):
+        """Per ray: Embree's face (-1: miss), then on it in the caller's precision the
+        distance t to its plane, the point, the unit normal and the side (front: the ray
+        meets the side the normal points to). A hit clearly inside the face (barycentric
+        weights at least `margin`) and clearly in front of the start is taken; any other
+        is judged by the kernel (`_woop`, on the face's `corners` of `vertices`, with the
+        self-hit bound `ulps`): `status` 0 where the hit stands, else 1 where the kernel
+        rejects it and the ray passes inside the face too near its start (the surface it
+        leaves), 2 where it passes outside (its `mask` false; the caller settles both). A
+        miss: t = inf, point = origin, normal 0, mask and front False, status 0.
+        `faces [F, 16]`: see `face_rows`. `mask` must come all True and `status` all 0:
+        only the rays that differ are written there (one write to memory out of cache
+        fewer per array and ray, where the rays are sorted). Embree is asked `width` rays
+        at a time (4, 8 or 16)."""
+        ray, iray, valid, args = _buffers(width)
+        sorted_ = order.shape[0] > 0
+        if sorted_:  # the rays in that order, read once (independent loads overlap)
+            origin, direction = _gather(origin, order), _gather(direction, order)
+        m = origin.shape[0]
+        reach_k = margin / (1.0 - margin)
+        found = np.empty(min(m, FUSED_CHUNK), np.int64)
+        # Embree's queries for a run of rays, then the second phase over the run: done
+        # packet by packet, the face rows read between Embree's calls pushed its hierarchy
+        # out of cache (1.15 times the time on 1,000,000 sorted rays and 327,680 faces)
+        for start in range(0, m, FUSED_CHUNK):
+            stop = min(m, start + FUSED_CHUNK)
+            for lo in range(start, stop, width):
+                n = min(width, stop - lo)
+                coherent = _load_packet(ray, iray, valid, width, origin, direction, lo, n, jitter, scale, limits)
+                _intersect(width, valid, scene, ray, args.ctypes.data if coherent else 0)
+                for k in range(n):
+                    found[lo - start + k] = iray[_PRIM * width + k] if iray[_GEOM * width + k] != _INVALID else -1
+            for j in range(start, stop):
+                r = order[j] if sorted_ else j
+                ox, oy, oz = origin[j, 0], origin[j, 1], origin[j, 2]
+                dx, dy, dz = direction[j, 0], direction[j, 1], direction[j, 2]
+                f = found[j - start]
+                if f < 0:
+                    _put_miss(r, ox, oy, oz, index, t, point, normal, mask, front)
+                    continue
+                row = faces[f]
+                tt, px, py, pz = _put_hit(r, f, ox, oy, oz, dx, dy, dz, row, index, t, point, normal, mask, front)
+                wx, wy, wz = px - row[0], py - row[1], pz - row[2]
+                u = wx * row[6] + wy * row[7] + wz * row[8]
+                v = wx * row[9] + wy * row[10] + wz * row[11]
+                # clearly in front: see triangles.second_phase (the kernel's self-hit bound)
+                reach = reach_k * (2.0 * max(max(abs(ox), abs(oy)), abs(oz)) + scale)
+                dinf = max(max(abs(dx), abs(dy)), abs(dz))
+                if min(u, v) >= margin and u + v <= 1.0 - margin and tt * dinf > reach:
+                    continue
+                hit, near = _woop(ox, oy, oz, dx, dy, dz, vertices, corners[f, 0], corners[f, 1], corners[f, 2], ulps)
+                if not hit:
+                    mask[r] = False
+                    status[r] = 1 if near else 2
+
+    @numba.njit(nogil=True, cache=True)
+    def coherent_share(origin, direction, limits, samples):
+        """The share of coherent packets of `width` rays among `samples` packets spread
+        over the rays."""
+        ray, iray, valid, _ = _buffers(width)
+        m = origin.shape[0]
+        packs = (m + width - 1) // width
+        step = max(1, packs // samples)
+        seen = hits = 0
+        for p in range(0, packs, step):
+            lo = p * width
+            hits += _load_packet(ray, iray, valid, width, origin, direction, lo, min(width, m - lo), 0.0, 0.0, limits)
+            seen += 1
+        return hits / max(seen, 1)
+
+    return SimpleNamespace(query=query, fused=fused, coherent_share=coherent_share)
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
@@ -335,21 +384,6 @@ def _gather(a, order):
         r = order[i]
         out[i, 0], out[i, 1], out[i, 2] = a[r, 0], a[r, 1], a[r, 2]
     return out
-
-
-@numba.njit(nogil=True, cache=True)
-def _coherent_share(origin, direction, limits, samples):
-    """The share of coherent packets among `samples` packets spread over the rays."""
-    ray, iray, valid, _ = _buffers()
-    m = origin.shape[0]
-    packs = (m + WIDTH - 1) // WIDTH
-    step = max(1, packs // samples)
-    seen = hits = 0
-    for p in range(0, packs, step):
-        lo = p * WIDTH
-        hits += _load_packet(ray, iray, valid, origin, direction, lo, min(WIDTH, m - lo), 0.0, 0.0, limits)
-        seen += 1
-    return hits / max(seen, 1)
 
 
 @numba.njit(nogil=True, cache=True, inline="always")

@@ -3,8 +3,9 @@
 The `embreex` package ships Intel Embree 4 but binds only its one-ray query, called ray
 by ray from Cython, after which the candidates are checked in torch. Here the same
 library is called directly: its scene is built through `ctypes` and queried with
-`rtcIntersect16` (16 rays per call) from loops compiled by numba (`core.accel._compiled`,
-imported on first use). The same loop moves each ray sideways (`embree.JITTER`) before
+`rtcIntersect16`, `8` or `4` (the widest packet this CPU's Embree runs natively: 16
+with AVX-512, 8 with AVX2; see `width`) from loops compiled by numba
+(`core.accel._compiled`, imported on first use). The same loop moves each ray sideways (`embree.JITTER`) before
 the query and, after it, computes the hit on the chosen face in the caller's precision,
 takes it where it is clearly inside and in front, and judges the others with the
 watertight kernel compiled (the same answer as `kernels.triangle_intersect`, bit for bit).
@@ -41,7 +42,10 @@ COHERENT_WIDTH = 0.02
 # None: each query decides as above; True or False: every packet together, or none.
 TOGETHER = None
 
-WIDTH = 16  # rays per packet (rtcIntersect16)
+# Rays per packet: None, the widest Embree runs natively here (`width`); or 4, 8 or 16.
+# A width the CPU lacks still works, emulated by Embree ray by ray: rtcIntersect16 on an
+# AVX2 machine took 2.5 times as long as rtcIntersect8 on camera rays (bench_mitsuba.py).
+WIDTH = None
 # A mesh query of fewer rays goes to embreex's one-ray query and the torch second phase
 # (`EmbreeIndex.packets_for`): numba's import and the loading of the compiled loops take
 # about 0.4 s once per process, more than packets save on small queries (README, "First
@@ -52,7 +56,7 @@ FROM_RAYS = 1 << 17
 # anyway and the sort costs more than it saves (benchmarks/bench_packets.py).
 SORT_BELOW = 1 << 16
 SORT_FACES = 1 << 17
-# The words of an RTCRayHit16 (Embree 4, rtcore_ray.h), each WIDTH wide: the ray
+# The words of an RTCRayHit4/8/16 (Embree 4, rtcore_ray.h), each as wide as the packet: the ray
 # org_x org_y org_z tnear dir_x dir_y dir_z time tfar mask id flags, then the hit
 # Ng_x Ng_y Ng_z u v primID geomID instID[1] instPrimID[1].
 _TFAR, _MASK, _ID, _FLAGS, _PRIM, _GEOM = 8, 9, 10, 11, 17, 18
@@ -101,12 +105,28 @@ def _load():
                             ("rtcNewGeometry", p, [p, i]), ("rtcSetNewGeometryBuffer", p, [p, i, u, i, z, z]),
                             ("rtcCommitGeometry", None, [p]), ("rtcAttachGeometry", u, [p, p]),
                             ("rtcReleaseGeometry", None, [p]), ("rtcCommitScene", None, [p]),
-                            ("rtcReleaseScene", None, [p]), ("rtcGetDeviceError", i, [p])):
+                            ("rtcReleaseScene", None, [p]), ("rtcGetDeviceError", i, [p]),
+                            ("rtcGetDeviceProperty", ctypes.c_ssize_t, [p, i])):
         fn = getattr(lib, name)
         fn.restype, fn.argtypes = res, args
     lib.device = lib.rtcNewDevice(None)
     _lib, _k = lib, _compiled
     return True
+
+
+def width():
+    """Rays per packet: `WIDTH` if set, else the widest packet that Embree runs natively
+    on this CPU (RTC_DEVICE_PROPERTY_NATIVE_RAY16/8/4_SUPPORTED, 34/33/32), else 4."""
+    if WIDTH is not None:
+        if WIDTH not in (4, 8, 16):
+            raise ValueError(f"packets.WIDTH: expected None, 4, 8 or 16, got {WIDTH!r}")
+        return WIDTH
+    if not _load():
+        return 4
+    for size, prop in ((16, 34), (8, 33), (4, 32)):
+        if _lib.rtcGetDeviceProperty(_lib.device, prop) == 1:
+            return size
+    return 4  # pragma: no cover - Embree always has SSE's 4
 
 
 def compiled():
@@ -122,7 +142,7 @@ def available():
 
 class PacketScene:
     """An Embree scene (float32, robust mode: watertight along shared edges) of a mesh's
-    triangles, queried 16 rays at a time. `vertices [V, 3]` and `faces [F, 3]` numpy."""
+    triangles, queried `width()` rays at a time (`self.width`, fixed when built). `vertices [V, 3]` and `faces [F, 3]` numpy."""
 
     def __init__(self, vertices, faces):
         if not _load():
@@ -147,6 +167,8 @@ class PacketScene:
         if error:  # pragma: no cover - out of memory and the like
             raise RuntimeError(f"Embree could not build the scene (RTCError {error})")
         self.faces = len(faces)
+        self.width = width()
+        self.loops = _k.for_width(self.width)  # (compiled on first call)
         finite = vertices[np.isfinite(vertices).all(1)]
         self.extent = float((finite.max(0) - finite.min(0)).max()) if len(finite) else 0.0
         # the box `_morton_order` keys the rays on (lo, then hi)
@@ -165,7 +187,7 @@ class PacketScene:
         faces, of which at most half of the sample's packets are coherent, `_morton_order`
         (rays that enter the mesh's box near each other, going the same way,
         together), which keeps the hierarchy's nodes in cache."""
-        share = _k._coherent_share(origin, direction, self.limits(2), 256) if origin.shape[0] else 0.0
+        share = self.loops.coherent_share(origin, direction, self.limits(2), 256) if origin.shape[0] else 0.0
         mode = 1 if share >= 0.9 else 0 if share <= 0.1 else 2
         if TOGETHER is not None:
             mode = int(TOGETHER)
@@ -181,14 +203,14 @@ class PacketScene:
         `order` and `limits` from `plan` (an empty order: as they come); with `jitter` > 0
         each ray starts `jitter * max(|origin|_inf, scale)` sideways."""
         want = tfar is not None
-        _k._query(self.scene, origin, direction, order, prim, tfar if want else np.empty(0, np.float32), want,
-               float(jitter), float(scale), limits)
+        self.loops.query(self.scene, origin, direction, order, prim,
+                         tfar if want else np.empty(0, np.float32), want, float(jitter), float(scale), limits)
 
     def intersect(self, origin, direction, order, limits, faces, vertices, corners, ulps, margin, scale, jitter, out):
         """The query and the second phase, the kernel where it is needed, in one pass:
-        see `_fused`."""
-        _k._fused(self.scene, origin, direction, order, faces, vertices, corners, ulps, float(margin), float(scale),
-               float(jitter), limits, *out)
+        see `_compiled.for_width`'s `fused`."""
+        self.loops.fused(self.scene, origin, direction, order, faces, vertices, corners, ulps, float(margin),
+                         float(scale), float(jitter), limits, *out)
 
     def limits(self, mode=None):
         """`_coherent`'s limits: COHERENT_ANGLE, COHERENT_WIDTH, COHERENT_SPREAD,
