@@ -333,14 +333,24 @@ def test_fused_gradients_of_a_loss_over_some_fields(over):
             assert float((ours - theirs).norm() / theirs.norm()) < 1e-12
 
 
-def test_fused_gradients_match_autograd_of_the_torch_second_phase():
+@pytest.mark.parametrize("rays", ["scattered", "camera"])
+def test_fused_gradients_match_autograd_of_the_torch_second_phase(rays):
     """d(loss)/d(vertices, origins, directions) of a loss over t, points and normals, some
-    rays missing: the compiled backward against autograd through the torch second phase."""
-    v, f = icosphere(3, dtype=torch.float64)
-    o, d = scattered_rays(6000, seed=8, target=1.3)  # about a third miss
+    rays missing: the compiled backward against autograd through the torch second phase.
+    Camera rays on a coarse sphere come in long runs on one face, whose sums the
+    backward adds to the face's vertices once per run."""
+    if rays == "camera":
+        v, f = icosphere(1, dtype=torch.float64)
+        o, d = camera_rays(80)
+    else:
+        v, f = icosphere(3, dtype=torch.float64)
+        o, d = scattered_rays(6000, seed=8, target=1.3)  # about a third miss
     weights = torch.randn(len(o), 7, generator=torch.Generator().manual_seed(9), dtype=torch.float64)
     ref, gv_ref, go_ref, gd_ref = torch_reference(v, f, o, d, weights)
     assert 0.2 < float((~ref.mask).double().mean()) < 0.6
+    faces = ref.index[ref.mask]
+    runs = 1 + int((faces[1:] != faces[:-1]).sum())
+    assert (len(faces) / runs > 5) == (rays == "camera")
     vv, oo, dd = (x.clone().requires_grad_() for x in (v, o, d))
     hit = Mesh(vv, f).intersect(Rays(oo, dd))
     loss(hit, weights).backward()

@@ -476,37 +476,71 @@ def _backward(origin, direction, vertices, faces, index, t, gt, gp, gn, go, gd, 
     p0 p1 p2, n = (p1 - p0) x (p2 - p0), t = n.(p0 - o) / n.d, so
     dt/do = -n / n.d, dt/dd = -t n / n.d, dt/dp0 = n / n.d (directly) and
     dt/dn = (p0 - o - t d) / n.d; d(n / |n|)/dn = (I - u u^T) / |n|; and a gradient G
-    on n = e1 x e2 is e2 x G on e1 and G x e1 on e2. A miss's point is its origin."""
+    on n = e1 x e2 is e2 x G on e1 and G x e1 on e2. A miss's point is its origin.
+
+    What goes to the vertices is linear in per-ray sums with the face's n, e1, e2 fixed:
+    sum g (g = dL/dt / n.d), sum g (p0 - o - t d) and sum of the normals' gradients. So
+    these are summed over each run of rays on one face (a camera's neighbours hit the
+    same face) and the face's vertices are written once per run, not once per ray
+    (on the render scene of benchmarks/bench_mitsuba.py, 3 times faster)."""
     m = origin.shape[0]
     rays = go.shape[0] > 0
     dirs = gd.shape[0] > 0
     points = gp.shape[0] > 0
     normals = gn.shape[0] > 0
-    for r in range(m):
-        f = index[r]
+    cur = -1  # the face of the run, its corners and vectors, and the run's sums
+    a = b = c = 0
+    p0x = p0y = p0z = e1x = e1y = e1z = e2x = e2y = e2z = nx = ny = nz = ln = 0.0
+    sg = swx = swy = swz = snx = sny = snz = 0.0
+    for r in range(m + 1):
+        f = index[r] if r < m else -2
+        if f != cur and cur >= 0:  # the run on face cur ends: its vertices' share
+            gx, gy, gz = swx, swy, swz  # the gradient on n
+            if normals and ln > 0:  # the unit normal's share: (I - u u^T) / |n| on the summed gradients
+                ux, uy, uz = nx / ln, ny / ln, nz / ln
+                s = snx * ux + sny * uy + snz * uz
+                gx += (snx - s * ux) / ln
+                gy += (sny - s * uy) / ln
+                gz += (snz - s * uz) / ln
+            # n = e1 x e2: e2 x G on e1, G x e1 on e2
+            g1x, g1y, g1z = e2y * gz - e2z * gy, e2z * gx - e2x * gz, e2x * gy - e2y * gx
+            g2x, g2y, g2z = gy * e1z - gz * e1y, gz * e1x - gx * e1z, gx * e1y - gy * e1x
+            gv[a, 0] += sg * nx - (g1x + g2x)
+            gv[a, 1] += sg * ny - (g1y + g2y)
+            gv[a, 2] += sg * nz - (g1z + g2z)
+            gv[b, 0] += g1x
+            gv[b, 1] += g1y
+            gv[b, 2] += g1z
+            gv[c, 0] += g2x
+            gv[c, 1] += g2y
+            gv[c, 2] += g2z
+            cur = -1
+        if r == m:
+            break
         if f < 0:
             if rays and points:
                 for j in range(3):
                     go[r, j] += gp[r, j]
             continue
-        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        p0x, p0y, p0z = np.float64(vertices[a, 0]), np.float64(vertices[a, 1]), np.float64(vertices[a, 2])
-        e1x, e1y, e1z = vertices[b, 0] - p0x, vertices[b, 1] - p0y, vertices[b, 2] - p0z
-        e2x, e2y, e2z = vertices[c, 0] - p0x, vertices[c, 1] - p0y, vertices[c, 2] - p0z
-        nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+        if f != cur:  # a new run: the face's corners and vectors
+            cur = f
+            a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+            p0x, p0y, p0z = np.float64(vertices[a, 0]), np.float64(vertices[a, 1]), np.float64(vertices[a, 2])
+            e1x, e1y, e1z = vertices[b, 0] - p0x, vertices[b, 1] - p0y, vertices[b, 2] - p0z
+            e2x, e2y, e2z = vertices[c, 0] - p0x, vertices[c, 1] - p0y, vertices[c, 2] - p0z
+            nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+            ln = np.sqrt(nx * nx + ny * ny + nz * nz) if normals else 0.0
+            sg = swx = swy = swz = snx = sny = snz = 0.0
         dx, dy, dz = np.float64(direction[r, 0]), np.float64(direction[r, 1]), np.float64(direction[r, 2])
         den = nx * dx + ny * dy + nz * dz
         tt = np.float64(t[r])
         gpx, gpy, gpz = 0.0, 0.0, 0.0
         if points:
             gpx, gpy, gpz = np.float64(gp[r, 0]), np.float64(gp[r, 1]), np.float64(gp[r, 2])
-        gx, gy, gz = 0.0, 0.0, 0.0  # the gradient on n
-        ln = np.sqrt(nx * nx + ny * ny + nz * nz) if normals else 0.0
-        if ln > 0:  # the unit normal's share
-            ux, uy, uz = nx / ln, ny / ln, nz / ln
-            gnx, gny, gnz = np.float64(gn[r, 0]), np.float64(gn[r, 1]), np.float64(gn[r, 2])
-            s = gnx * ux + gny * uy + gnz * uz
-            gx, gy, gz = (gnx - s * ux) / ln, (gny - s * uy) / ln, (gnz - s * uz) / ln
+        if normals:
+            snx += np.float64(gn[r, 0])
+            sny += np.float64(gn[r, 1])
+            snz += np.float64(gn[r, 2])
         if rays:
             go[r, 0] += gpx
             go[r, 1] += gpy
@@ -526,21 +560,7 @@ def _backward(origin, direction, vertices, faces, index, t, gt, gp, gn, go, gd, 
                 gd[r, 0] -= g * tt * nx
                 gd[r, 1] -= g * tt * ny
                 gd[r, 2] -= g * tt * nz
-            gx += g * (p0x - ox - tt * dx)
-            gy += g * (p0y - oy - tt * dy)
-            gz += g * (p0z - oz - tt * dz)
-            gv[a, 0] += g * nx
-            gv[a, 1] += g * ny
-            gv[a, 2] += g * nz
-        # n = e1 x e2: e2 x G on e1, G x e1 on e2
-        g1x, g1y, g1z = e2y * gz - e2z * gy, e2z * gx - e2x * gz, e2x * gy - e2y * gx
-        g2x, g2y, g2z = gy * e1z - gz * e1y, gz * e1x - gx * e1z, gx * e1y - gy * e1x
-        gv[b, 0] += g1x
-        gv[b, 1] += g1y
-        gv[b, 2] += g1z
-        gv[c, 0] += g2x
-        gv[c, 1] += g2y
-        gv[c, 2] += g2z
-        gv[a, 0] -= g1x + g2x
-        gv[a, 1] -= g1y + g2y
-        gv[a, 2] -= g1z + g2z
+            sg += g
+            swx += g * (p0x - ox - tt * dx)
+            swy += g * (p0y - oy - tt * dy)
+            swz += g * (p0z - oz - tt * dz)
