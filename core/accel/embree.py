@@ -211,14 +211,22 @@ class EmbreeIndex:
 
     def intersect(self, origin, direction, faces, vertices, corners, margin, out):
         """Embree's face per ray, the second phase and the kernel where it is needed, in
-        one pass (`_compiled._fused`): fills `out` = (index, t, point, normal, mask, front,
-        status), numpy arrays; `faces` is `packets.face_rows` of the mesh in the rays'
-        dtype, `vertices` its vertices in that dtype and `corners` its faces (tensors)."""
+        one pass (`_compiled.for_width`'s `fused`): fills `out` = (index, t, point,
+        normal, mask, front, status), numpy arrays; `faces` is `packets.face_rows` of the
+        mesh in the rays' dtype, `vertices` its vertices in that dtype and `corners` its
+        faces (tensors). Returns the rows whose status is not 0 (int64, ascending)."""
         o, d, rows = origin.contiguous().numpy(), direction.contiguous().numpy(), faces.numpy()
         v, c = vertices.contiguous().numpy(), corners.contiguous().numpy()
         ulps = packets._ulps(vertices)
-        self._split(o, d, None, lambda oo, dd, order, limits, sl: self.packets.intersect(
-            oo, dd, order, limits, rows, v, c, ulps, margin, self.scale, JITTER, [x[sl] for x in out]))
+        flagged = []
+
+        def work(oo, dd, order, limits, sl):
+            into = np.empty(oo.shape[0] if sl.start is not None else order.shape[0], np.int64)  # (not touched)
+            count = self.packets.intersect(oo, dd, order, limits, rows, v, c, ulps, margin, self.scale, JITTER,
+                                           [x[sl] for x in out] + [into])
+            flagged.append(into[:count] + (sl.start or 0))
+        self._split(o, d, None, work)
+        return np.sort(np.concatenate(flagged)) if len(flagged) > 1 else np.sort(flagged[0])
 
     def backward(self, origin, direction, vertices, faces, index, t, gt, gp, gn, go, gd, gv):
         """`packets.backward` (the gradients of `intersect`'s record, numpy arrays) with the

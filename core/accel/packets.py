@@ -208,8 +208,9 @@ class PacketScene:
 
     def intersect(self, origin, direction, order, limits, faces, vertices, corners, ulps, margin, scale, jitter, out):
         """The query and the second phase, the kernel where it is needed, in one pass:
-        see `_compiled.for_width`'s `fused`."""
-        self.loops.fused(self.scene, origin, direction, order, faces, vertices, corners, ulps, float(margin),
+        see `_compiled.for_width`'s `fused` (`out` its record, status and flagged rows).
+        Returns the number of flagged rows."""
+        return self.loops.fused(self.scene, origin, direction, order, faces, vertices, corners, ulps, float(margin),
                          float(scale), float(jitter), limits, *out)
 
     def limits(self, mode=None):
@@ -239,9 +240,15 @@ def nearest_all(origin, direction, vertices, corners, centre, radius):
                                          centre.contiguous().numpy(), radius.contiguous().numpy()))
 
 
+_ULPS = {}
+
+
 def _ulps(vertices):
     """The kernel's self-hit bound factor, SELF_HIT_ULPS * eps, in the vertices' dtype."""
-    return np.dtype(str(vertices.dtype).replace("torch.", "")).type(kernels.SELF_HIT_ULPS * torch.finfo(vertices.dtype).eps)
+    dtype = vertices.dtype
+    if dtype not in _ULPS:
+        _ULPS[dtype] = np.dtype(str(dtype).replace("torch.", "")).type(kernels.SELF_HIT_ULPS * torch.finfo(dtype).eps)
+    return _ULPS[dtype]
 
 
 def backward(*arrays):

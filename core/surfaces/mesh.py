@@ -292,14 +292,11 @@ class Mesh(Surface):
         rays whose face the kernel rejects are settled as in `_intersect`."""
         origin, direction = rays.origin, rays.direction
         if torch.is_grad_enabled() and (origin.requires_grad or direction.requires_grad or vertices.requires_grad):
-            *fields, status = _FusedHit.apply(origin, direction, vertices, self, index)
+            *fields, rows, near = _FusedHit.apply(origin, direction, vertices, self, index)
             hit = Hit(*fields)
         else:
-            hit, status = _fused_forward(self, index, origin.detach(), direction.detach(), vertices.detach(), out)
-        # (numpy, on one thread: a torch op this long would wake its OpenMP workers, whose
-        # spinning then takes the cores from the next query's threads)
-        rows = torch.from_numpy(np.flatnonzero(status.numpy() != 0))  # (15 times faster on bool than int8)
-        return self._settle(hit, rays, vertices, rows, status[rows] == 1, packed=True) if rows.numel() else hit
+            hit, rows, near = _fused_forward(self, index, origin.detach(), direction.detach(), vertices.detach(), out)
+        return self._settle(hit, rays, vertices, rows, near, packed=True) if rows.numel() else hit
 
     def _settle_side(self, origin, direction, vertices, hit, rows):
         """`embree.settle` for `rows` of the record `hit` (numpy views; no gradients) whose
@@ -330,29 +327,30 @@ class Mesh(Surface):
 
 
 def _fused_forward(mesh, index, origin, direction, vertices, out=None):
-    """The hit record by `EmbreeIndex.intersect` (no gradients) and its `status` (see
-    `_compiled._fused`); points and normals are written into `out [m, 2, 3]` if given."""
+    """The hit record by `EmbreeIndex.intersect` (no gradients), the `rows` (int64) left
+    for `Mesh._settle` and, for each, whether its ray passes inside its face too near
+    its start (`near`; see `_compiled.for_width`'s `fused`). Points and normals are
+    written into `out [m, 2, 3]` if given."""
     m, dtype = origin.shape[0], origin.dtype
     if out is None:
         out = torch.empty(m, 2, 3, dtype=dtype)
-    # mask all True and status all 0 to start with (see `_compiled._fused`), by numpy on
-    # this thread (a torch fill this long would wake its OpenMP workers)
+    # mask all True and status all 0 to start with (see `_compiled.for_width`), by numpy
+    # on this thread (a torch fill this long would wake its OpenMP workers)
     hit = Hit(torch.empty(m, dtype=dtype), out[:, 0], out[:, 1], torch.from_numpy(np.ones(m, np.bool_)),
               torch.empty(m, dtype=torch.bool), torch.empty(m, dtype=torch.long))
-    status = torch.from_numpy(np.zeros(m, np.int8))
-    arrays = [x.numpy() for x in (hit.index, hit.t, hit.point, hit.normal, hit.mask, hit.front, status)]
-    rows = mesh._cached(("rows", dtype), lambda: face_rows(*mesh.face_table(dtype)))
-    index.intersect(origin, direction, rows, vertices, mesh.faces, CHECK_MARGIN, arrays)
-    # the rays just outside their face, settled here (compiled; their records mended in
-    # place, so that `_FusedHit` saves the final faces and distances); the rays that this
-    # leaves, and those near their start, keep their status for `Mesh._settle`
-    flags = arrays[-1]
-    side = np.flatnonzero(flags == 2)
-    if side.size:
-        left = mesh._settle_side(origin, direction, vertices, hit, side)
-        flags[side] = 0
-        flags[left] = 2
-    return hit, status
+    arrays = [x.numpy() for x in (hit.index, hit.t, hit.point, hit.normal, hit.mask, hit.front)] + [np.zeros(m, np.int8)]
+    table = mesh._cached(("rows", dtype), lambda: face_rows(*mesh.face_table(dtype)))
+    rows = index.intersect(origin, direction, table, vertices, mesh.faces, CHECK_MARGIN, arrays)
+    near = arrays[-1][rows] == 1
+    if rows.size > near.sum():
+        # the rays just outside their face, settled here (compiled; their records mended
+        # in place, so that `_FusedHit` saves the final faces and distances); the rays that
+        # this leaves, and those near their start, are left for `Mesh._settle`
+        left = mesh._settle_side(origin, direction, vertices, hit, rows[~near])
+        keep = near.copy()
+        keep[np.searchsorted(rows, left)] = True
+        rows, near = rows[keep], near[keep]
+    return hit, torch.from_numpy(rows), torch.from_numpy(near)
 
 
 class _FusedHit(torch.autograd.Function):
@@ -363,13 +361,13 @@ class _FusedHit(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, origin, direction, vertices, mesh, index):
-        hit, status = _fused_forward(mesh, index, origin.detach(), direction.detach(), vertices.detach())
-        ctx.mark_non_differentiable(hit.mask, hit.front, hit.index, status)
+        hit, rows, near = _fused_forward(mesh, index, origin.detach(), direction.detach(), vertices.detach())
+        ctx.mark_non_differentiable(hit.mask, hit.front, hit.index, rows, near)
         ctx.save_for_backward(origin.detach(), direction.detach(), vertices.detach(), hit.t)
         # (the caller mends `index` in place on the rows it settles anew, whose values it
         # also replaces, so that no gradient comes back to them here)
         ctx.faces, ctx.index, ctx.embree = mesh.faces, hit.index, index
-        return hit.t, hit.point, hit.normal, hit.mask, hit.front, hit.index, status
+        return hit.t, hit.point, hit.normal, hit.mask, hit.front, hit.index, rows, near
 
     @staticmethod
     def backward(ctx, gt, gp, gn, *_):
