@@ -335,9 +335,9 @@ def _rs_block(q, a, n, opl, p, k, origin):
     """The sum over one block of sources (q [s, 3], a [s], n [s or 1, 3], opl [s] float64)
     at one block of pixels (p [b, 3]): [b] complex.
 
-    r comes from r^2 = |p'|^2 + |q'|^2 - 2 p'.q' (one matrix product instead of three
-    differences, squares and sums over [b, s]), with p' and q' taken from the block's mean
-    source point, so |p'| ~ r and the rounding of r^2 (about eps |p'|^2) costs r only
+    r comes from r^2 = |p'|^2 + |q'|^2 - 2 p'.q' (three products and sums over [b, s]
+    instead of three differences, squares and sums), with p' and q' taken from the
+    sources' mean point, so |p'| ~ r and the rounding of r^2 (about eps |p'|^2) costs r only
     eps |p'|^2 / (2 r): 1e-13 mm at a metre, 1e-9 rad of phase at 633 nm (the bench's
     Huygens row measures the sum against a longdouble one). `origin` [3] float64: the
     sources' mean point, the same for every block (so the terms do not depend on the
@@ -345,13 +345,22 @@ def _rs_block(q, a, n, opl, p, k, origin):
     real = a.real.dtype
     q, p, n = q.double(), p.double(), n.double()  # float64: r must hold its digits for the phase
     q, p = q - origin, p - origin
-    r2 = torch.addmm((q * q).sum(1)[None, :] + (p * p).sum(1)[:, None], p, q.T, alpha=-2.0)
-    r = torch.sqrt(r2.clamp(min=torch.finfo(torch.float64).tiny))
+    # p'.q' term by term, not by a matrix product: a product's rounding depends on where
+    # an entry falls in the kernel's tiles, so the same source and pixel in blocks of other
+    # shapes (a field summed in parts, `core.distributed`) came out an ulp apart, 2e-10 rad
+    # of phase at 633 nm and 100 mm; elementwise, every entry is the same in any block
+    r2 = p[:, 0:1] * q[:, 0]
+    r2 += p[:, 1:2] * q[:, 1]
+    r2 += p[:, 2:3] * q[:, 2]
+    r2 *= -2.0
+    r2 += (q * q).sum(1)[None, :]
+    r2 += (p * p).sum(1)[:, None]
+    r = torch.sqrt(r2.clamp_(min=torch.finfo(torch.float64).tiny))
     del r2
     if n.shape[0] == 1:  # n . (p - q) = cos(theta) r
-        along = (p @ n[0])[:, None] - (q @ n[0])[None, :]
+        along = (p * n[0]).sum(1)[:, None] - (q * n[0]).sum(1)[None, :]
     else:
-        along = p @ n.T - (q * n).sum(1)[None, :]
+        along = p[:, 0:1] * n[:, 0] + p[:, 1:2] * n[:, 1] + p[:, 2:3] * n[:, 2] - (q * n).sum(1)[None, :]
     # k (opl + r) reduced modulo 2 pi in float64 before it meets a sine (see `huygens`)
     phase = torch.remainder(k * (r + opl), TWO_PI).to(real)
     inverse = (1.0 / r).to(real)
