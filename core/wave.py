@@ -347,7 +347,7 @@ def _rs_block(q, a, n, opl, p, k, origin):
     q, p = q - origin, p - origin
     # p'.q' term by term, not by a matrix product: a product's rounding depends on where
     # an entry falls in the kernel's tiles, so the same source and pixel in blocks of other
-    # shapes (a field summed in parts, `core.distributed`) came out an ulp apart, 2e-10 rad
+    # shapes (a field summed in parts, `core.distributed`) came out an ulp apart, 1.4e-10 rad
     # of phase at 633 nm and 100 mm; elementwise, every entry is the same in any block
     r2 = p[:, 0:1] * q[:, 0]
     r2 += p[:, 1:2] * q[:, 1]
