@@ -3,9 +3,9 @@ COHERENT_SPREAD), and what sorting scattered rays gains.
 
     python benchmarks/bench_packets.py [--rays 262144] [--rounds 3] [--sort-only]
 
-Pinned to one CPU, one thread. Rays come in packets of 16: a first ray as in
-bench_mitsuba.py (from a sphere of radius 3 around the mesh, aimed within 0.8 of its
-centre), and 15 more whose directions lie within an angle of it and whose start points
+Pinned to one CPU, one thread. Rays come in packets of `packets.width()` (16 with
+AVX-512, 8 with AVX2): a first ray as in bench_mitsuba.py (from a sphere of radius 3
+around the mesh, aimed within 0.8 of its centre), and the others with directions lie within an angle of it and whose start points
 lie within a spread (a fraction of the mesh's size) of its. For each angle and spread the
 same rays are traced with every packet together (Embree's coherent flag) and with every
 packet ray by ray; the table gives together / ray by ray (< 1: together is faster), the
@@ -38,21 +38,23 @@ from bench_mesh import render_scene  # noqa: E402
 
 
 def beams(n, angle, spread, centre, radius, g):
-    """n rays in packets of 16 around scattered first rays (see the module notes)."""
-    k = n // 16
+    """n rays in packets of `packets.width()` around scattered first rays (see the module
+    notes)."""
+    w = packets.width()
+    k = n // w
     o = torch.randn(k, 3, generator=g, dtype=torch.float64)
     o = centre + o / o.norm(dim=1, keepdim=True) * 3 * radius
     d = centre + (torch.rand(k, 3, generator=g, dtype=torch.float64) * 2 - 1) * 0.8 * radius - o
     d = d / d.norm(dim=1, keepdim=True)
-    # 15 companions: a direction within `angle` (uniform over the cap), a start within `spread`
-    cos = 1 - torch.rand(k, 16, generator=g, dtype=torch.float64) * (1 - math.cos(angle))
-    phi = torch.rand(k, 16, generator=g, dtype=torch.float64) * 2 * math.pi
+    # w - 1 companions: a direction within `angle` (uniform over the cap), a start within `spread`
+    cos = 1 - torch.rand(k, w, generator=g, dtype=torch.float64) * (1 - math.cos(angle))
+    phi = torch.rand(k, w, generator=g, dtype=torch.float64) * 2 * math.pi
     a = torch.linalg.cross(d, torch.tensor([0.48, 0.6, 0.64], dtype=torch.float64).expand_as(d))
     a = a / a.norm(dim=1, keepdim=True)
     b = torch.linalg.cross(d, a)
     sin = torch.sqrt(1 - cos * cos)
     dd = cos[..., None] * d[:, None] + sin[..., None] * (torch.cos(phi)[..., None] * a[:, None] + torch.sin(phi)[..., None] * b[:, None])
-    oo = o[:, None] + (torch.rand(k, 16, 3, generator=g, dtype=torch.float64) * 2 - 1) * spread * 2 * radius
+    oo = o[:, None] + (torch.rand(k, w, 3, generator=g, dtype=torch.float64) * 2 - 1) * spread * 2 * radius
     dd[:, 0], oo[:, 0] = d, o
     return oo.reshape(-1, 3).float().numpy(), dd.reshape(-1, 3).float().numpy()
 

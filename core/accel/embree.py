@@ -113,7 +113,7 @@ class EmbreeIndex:
             self._arrays = (v.contiguous().numpy(), faces.detach().to("cpu", torch.int32).contiguous().numpy())
             self.count = self._arrays[1].shape[0]
         # Both built on first use: embreex's scene (`scene`, its one-ray query) and the one
-        # asked 16 rays at a time (`packets`, core.accel.packets, where numba is).
+        # asked in packets (`packets`, core.accel.packets, where numba is).
         self._scene = None
         self._packets = None
 

@@ -11,7 +11,7 @@ The search is split in two phases (DESIGN.md):
    (`core.surfaces.triangles.second_phase`: the distance to its plane, the point, the
    unit normal, the side), so gradients reach ray origins, directions and vertex
    positions at a cost of O(rays). For queries of `core.accel.packets.FROM_RAYS` rays or
-   more, where numba is, both phases run in one compiled pass over Embree's 16-ray
+   more, where numba is, both phases run in one compiled pass over Embree's ray
    packets instead (`Mesh._fused`, `_FusedHit`: the same faces and, to rounding, the same
    numbers, with a compiled closed-form backward pass).
 
