@@ -3,7 +3,7 @@
 
     python benchmarks/bench_mitsuba.py [--mitsuba-python /tmp/mitsuba-venv/bin/python]
                                        [--threads 1|all] [--rounds 3] [--calls 1] [--quick] [--json FILE]
-                                       [--cases icosphere,render]
+                                       [--cases icosphere,render] [--pairs 0]
 
 Mitsuba runs in its own interpreter (`--mitsuba-python`: a venv with mitsuba 3.9.1, which
 brings drjit 1.5.0; nothing is installed here) as a subprocess that waits for orders on
@@ -35,6 +35,10 @@ per round, the cases in turn with a rest before each, after a warm-up round (Mit
 kernels are compiled then), the best of `--rounds` kept: read the ratios (project time /
 Mitsuba time, < 1: the project is faster). Agreement: the fraction of rays on which both
 hit the same primitive (or both miss), and of those, with t within 1e-4 relative.
+`--pairs N`: then, per case and pass, N pairs of calls, the project's and Mitsuba's in
+turn with no rest, and the median and quartiles of the pairs' ratios: each pair meets the
+machine in one state, where the best of blocks of calls may take the two sides' best
+from minutes apart (this machine's speed drifts by up to 1.6x).
 """
 import argparse
 import json
@@ -206,6 +210,7 @@ def main():
     parser.add_argument("--calls", type=int, default=1, help="calls of each case in a row per round (best kept)")
     parser.add_argument("--quick", action="store_true", help="100,000 icosphere rays, a 200 x 200 render grid")
     parser.add_argument("--json", default=None, help="write the figures to this file")
+    parser.add_argument("--pairs", type=int, default=0, help="then this many paired calls per pass (project, Mitsuba in turn)")
     parser.add_argument("--cases", default="icosphere,render", help="which cases, comma-separated: icosphere, render")
     args = parser.parse_args()
     cases = args.cases.split(",")
@@ -291,6 +296,26 @@ def main():
                     if theirs is not None else ("-", "-", "-")
                 print(f"| {label} | {ours_key if theirs_key != 'forward, preliminary' else theirs_key} | {ours * 1e3:.1f} ms | "
                       f"{m / ours / 1e6:.2f} M | " + " | ".join(their_cells) + " |")
+
+        if peer and args.pairs:
+            # Paired: project and Mitsuba called in turn, one call each, `--pairs` times per
+            # pass with no rest, so that each pair meets the machine in one state; the
+            # median and quartiles of the pairs' ratios (this machine's speed drifts by up to
+            # 1.6x from minute to minute, which a best-of-blocks figure does not cancel)
+            print(f"\nPaired calls (project / Mitsuba, {args.pairs} pairs per pass: median [quartiles]):")
+            for name, info in report["cases"].items():
+                for ours_key, theirs_key in (("forward", "forward"), ("forward", "forward, preliminary"),
+                                             ("forward + backward", "forward + backward")):
+                    ours_fn, theirs_fn = fns[(name, ours_key, "project")], fns[(name, theirs_key, "mitsuba")]
+                    ratios = []
+                    for _ in range(args.pairs):
+                        start = time.perf_counter()
+                        ours_fn()
+                        ours = time.perf_counter() - start
+                        ratios.append(ours / theirs_fn())
+                    q1, q2, q3 = np.percentile(ratios, [25, 50, 75])
+                    info[f"paired {theirs_key}"] = dict(median=q2, quartiles=(q1, q3), pairs=args.pairs)
+                    print(f"  {name}, {theirs_key}: **{q2:.2f}x** [{q1:.2f}, {q3:.2f}]")
 
         if peer:
             print("\nAgreement (forward, Mitsuba's ray_intersect):")
