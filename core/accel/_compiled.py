@@ -364,7 +364,7 @@ def _nearest_all(origin, direction, vertices, corners, ulps, centre, radius):
     """The kernel's nearest face per ray (-1: none), ties to the lowest index, testing
     the faces whose bounding sphere (`centre`, `radius`, widened) the ray's line meets
     in front of its start or around it. The spheres are tested first for all faces, in
-    a loop with no branch (vectorized: 3 times faster than testing face by face)."""
+    a loop with no branch (vectorized: 3 to 4 times faster than testing face by face)."""
     best = np.full(origin.shape[0], -1, np.int64)
     count = corners.shape[0]
     cx, cy, cz = centre[:, 0].copy(), centre[:, 1].copy(), centre[:, 2].copy()
@@ -494,7 +494,7 @@ def _backward(origin, direction, vertices, faces, index, t, gt, gp, gn, go, gd, 
     sum g (g = dL/dt / n.d), sum g (p0 - o - t d) and sum of the normals' gradients. So
     these are summed over each run of rays on one face (a camera's neighbours hit the
     same face) and the face's vertices are written once per run, not once per ray
-    (on the render scene of benchmarks/bench_mitsuba.py, 3 times faster)."""
+    (on the render scene of benchmarks/bench_mitsuba.py, 3.4 ms against 6.7 ms)."""
     m = origin.shape[0]
     rays = go.shape[0] > 0
     dirs = gd.shape[0] > 0

@@ -226,7 +226,7 @@ class EmbreeIndex:
                                            [x[sl] for x in out] + [into])
             flagged.append(into[:count] + (sl.start or 0))
         self._split(o, d, None, work)
-        return np.sort(np.concatenate(flagged)) if len(flagged) > 1 else np.sort(flagged[0])
+        return np.sort(np.concatenate(flagged))
 
     def backward(self, origin, direction, vertices, faces, index, t, gt, gp, gn, go, gd, gv):
         """`packets.backward` (the gradients of `intersect`'s record, numpy arrays) with the
