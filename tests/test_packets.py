@@ -128,7 +128,9 @@ def test_a_camera_row_is_coherent_and_a_cone_of_the_same_angle_is_not():
 
     def coherent(o, d):
         ray, iray, valid, _ = K._buffers(16)
-        return K._load_packet(ray, iray, valid, 16, o.astype(np.float32), d.astype(np.float32), 0, 16, 0.0, 0.0, limits)
+        K._load_packet(ray, iray, valid, 16, o.astype(np.float32).reshape(-1), d.astype(np.float32).reshape(-1), 0, 16,
+                       np.float32(0.0), np.float32(0.0))
+        return K._coherent(ray, 16, 16, limits)
     assert coherent(start, row)
     assert not coherent(start, cone)
     spread = start + np.stack((np.zeros(16), np.linspace(0, 1, 16), np.zeros(16)), 1) * 0.05 * scene.extent
@@ -252,7 +254,7 @@ def test_the_compiled_ring_settle_gives_the_torch_settle_s_record(dtype, soup, m
     seen = spy_on_settle_side(monkeypatch)
     with torch.no_grad():
         compiled = mesh.intersect(rays)
-        monkeypatch.setattr(Mesh, "_settle_side", lambda self, origin, direction, vertices, hit, rows: rows)
+        monkeypatch.setattr(Mesh, "_settle_side", lambda self, origin, direction, vertices, hit, pn, rows: rows)
         by_torch = mesh.intersect(rays)
     assert seen[0] > 100  # the case under test happens
     for name in ("t", "normal", "mask", "front", "index"):
@@ -268,9 +270,9 @@ def spy_on_settle_side(monkeypatch):
     """How many rows each call of `Mesh._settle_side` gets (a list, filled as it runs)."""
     seen, real = [], Mesh._settle_side
 
-    def spy(self, origin, direction, vertices, hit, rows):
+    def spy(self, origin, direction, vertices, hit, pn, rows):
         seen.append(len(rows))
-        return real(self, origin, direction, vertices, hit, rows)
+        return real(self, origin, direction, vertices, hit, pn, rows)
     monkeypatch.setattr(Mesh, "_settle_side", spy)
     return seen
 
@@ -292,7 +294,7 @@ def test_gradients_through_the_compiled_ring_settle_match_the_torch_settle_s(mon
     seen = spy_on_settle_side(monkeypatch)
     compiled = grads()
     assert seen[0] > 100
-    monkeypatch.setattr(Mesh, "_settle_side", lambda self, origin, direction, vertices, hit, rows: rows)
+    monkeypatch.setattr(Mesh, "_settle_side", lambda self, origin, direction, vertices, hit, pn, rows: rows)
     by_torch = grads()
     assert torch.equal(compiled[0].index, by_torch[0].index) and bool(compiled[0].mask.all())
     for a, b in zip(compiled[1:], by_torch[1:]):

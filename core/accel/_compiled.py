@@ -10,6 +10,11 @@ from numba import types as _nt
 from .packets import _FLAGS, _GEOM, _ID, _INVALID, _MASK, _PRIM, _TFAR, _WORDS
 
 _P = _nt.uintp
+# Indices as unsigned words: numba then knows they are not negative and leaves out the
+# wrap-around of a negative index at each access (in the fused pass, with the record's
+# point and normal in one flat array: 1.07 times faster on the render scene of
+# benchmarks/bench_mitsuba.py). Rays and records are flat rows of 3 and of 6 numbers.
+_1, _2, _3, _4, _5, _6 = (np.uintp(k) for k in range(1, 7))
 # `fused` queries this many rays, then computes their hit records (a multiple of every
 # packet width; a constant of this file, so that numba's cache of the loops follows it)
 FUSED_CHUNK = 4096
@@ -22,58 +27,62 @@ _rtc_intersect16 = _nt.ExternalFunction("rtcIntersect16", _nt.void(_P, _P, _P, _
 @numba.njit(nogil=True, cache=True)
 def _buffers(width):
     """A packet of `width` rays (RTCRayHit4, 8 or 16, 64-byte aligned: 16, 32 and 64 are
-    required), as floats and as words, its valid mask and Embree's query arguments."""
+    required), as floats and as words, its valid mask and Embree's query arguments. The
+    words that no query changes are set here, once: tnear and time 0, mask all bits, id
+    and flags 0 (`_load_packet` writes the rest)."""
     raw = np.zeros(width * _WORDS + 16, np.float32)
     off = ((64 - raw.ctypes.data % 64) % 64) // 4
     ray = raw[off:off + width * _WORDS]
+    iray = ray.view(np.uint32)
+    for k in range(width):
+        iray[_MASK * width + k] = _INVALID
     args = np.zeros(8, np.uint32)  # RTCIntersectArguments: flags, feature mask, 3 null pointers
     args[0] = 1 << 16  # RTC_RAY_QUERY_FLAG_COHERENT
     args[1] = 0xFFFFFFFF  # RTC_FEATURE_FLAG_ALL
-    return ray, ray.view(np.uint32), np.zeros(width, np.int32), args
+    return ray, iray, np.zeros(width, np.int32), args
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
 def _intersect(width, valid, scene, ray, args):
-    """rtcIntersect4, 8 or 16 (`width`) on the packet; `args` 0: Embree's defaults."""
+    """rtcIntersect4, 8 or 16 (`width`) on the packet: `valid`, `ray` and `args` are the
+    addresses of `_buffers`' arrays (args 0: Embree's defaults), taken once per query
+    by the caller: each `.ctypes` of an array costs numba a reference count up and down
+    (atomic, 7 of them per packet with three arrays: 1.2 times the whole query's time
+    on the render scene of benchmarks/bench_mitsuba.py)."""
     if width == 16:
-        _rtc_intersect16(valid.ctypes.data, scene, ray.ctypes.data, args)
+        _rtc_intersect16(valid, scene, ray, args)
     elif width == 8:
-        _rtc_intersect8(valid.ctypes.data, scene, ray.ctypes.data, args)
+        _rtc_intersect8(valid, scene, ray, args)
     else:
-        _rtc_intersect4(valid.ctypes.data, scene, ray.ctypes.data, args)
+        _rtc_intersect4(valid, scene, ray, args)
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _load_packet(ray, iray, valid, width, origin, direction, lo, n, jitter, scale, limits):
-    """Fill the packet of `width` rays with rays lo..lo+n (moved sideways by `jitter`);
-    whether it is coherent (`_coherent`)."""
+def _load_packet(ray, iray, valid, width, origin, direction, lo, n, jitter, scale):
+    """Fill the packet of `width` rays (from `_buffers`) with rays lo..lo+n of `origin`,
+    `direction` (flat, 3 numbers a ray), each moved
+    sideways by `jitter` (float32, as `scale`) times the larger of its start point's
+    largest |coordinate| and `scale`. All in
+    float32, the sideways direction picked without a branch: 1.4 times faster than in
+    float64 with a branch, and the same numbers where `jitter` is a power of two."""
     for k in range(width):
         if k >= n:
             valid[k] = 0
             continue
-        r = lo + k
-        ox, oy, oz = np.float32(origin[r, 0]), np.float32(origin[r, 1]), np.float32(origin[r, 2])
-        dx, dy, dz = np.float32(direction[r, 0]), np.float32(direction[r, 1]), np.float32(direction[r, 2])
-        if jitter > 0:
-            # sideways by a fixed direction (the one less aligned with the ray)
-            along = abs(dx * np.float32(0.48507125) + dy * np.float32(0.72760688) + dz * np.float32(0.48507125))
-            shift = np.float32(max(max(abs(ox), abs(oy)), max(abs(oz), scale)) * jitter)
-            if along < 0.75:
-                ox += shift * np.float32(0.48507125)
-                oy += shift * np.float32(0.72760688)
-                oz += shift * np.float32(0.48507125)
-            else:
-                ox -= shift * np.float32(0.6)
-                oz += shift * np.float32(0.8)
-        ray[k], ray[width + k], ray[2 * width + k], ray[3 * width + k] = ox, oy, oz, 0.0
-        ray[4 * width + k], ray[5 * width + k], ray[6 * width + k], ray[7 * width + k] = dx, dy, dz, 0.0
+        r = np.uintp(lo + k) * _3
+        ox, oy, oz = np.float32(origin[r]), np.float32(origin[r + _1]), np.float32(origin[r + _2])
+        dx, dy, dz = np.float32(direction[r]), np.float32(direction[r + _1]), np.float32(direction[r + _2])
+        # sideways by a fixed direction (the one less aligned with the ray)
+        along = abs(dx * np.float32(0.48507125) + dy * np.float32(0.72760688) + dz * np.float32(0.48507125))
+        shift = max(max(abs(ox), abs(oy)), max(abs(oz), scale)) * jitter
+        a = along < np.float32(0.75)
+        ray[k] = ox + shift * (np.float32(0.48507125) if a else np.float32(-0.6))
+        ray[width + k] = oy + shift * (np.float32(0.72760688) if a else np.float32(0.0))
+        ray[2 * width + k] = oz + shift * (np.float32(0.48507125) if a else np.float32(0.8))
+        ray[4 * width + k], ray[5 * width + k], ray[6 * width + k] = dx, dy, dz
         ray[_TFAR * width + k] = np.inf
-        iray[_MASK * width + k] = _INVALID
-        iray[_ID * width + k] = 0
-        iray[_FLAGS * width + k] = 0
         iray[_GEOM * width + k] = _INVALID
         valid[k] = -1
-    return _coherent(ray, width, n, limits) if limits[4] == 2 else limits[4] == 1
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
@@ -129,16 +138,20 @@ def _make_loops(width):
     @numba.njit(nogil=True, cache=True)
     def query(scene, origin, direction, order, prim, tfar, want, jitter, scale, limits):
         ray, iray, valid, args = _buffers(width)
+        jitter32, scale32 = np.float32(jitter), np.float32(scale)  # (see _load_packet)
+        at = (valid.ctypes.data, ray.ctypes.data, args.ctypes.data)  # (see _intersect)
+        mode = limits[4]  # which packets go together: 0 none, 1 all, 2 as `_coherent` says
         sorted_ = order.shape[0] > 0
         if sorted_:  # the rays in that order, read once (independent loads overlap)
             origin, direction = _gather(origin, order), _gather(direction, order)
-        m = origin.shape[0]
+        m = origin.shape[0] // 3
         for lo in range(0, m, width):
             n = min(width, m - lo)
-            coherent = _load_packet(ray, iray, valid, width, origin, direction, lo, n, jitter, scale, limits)
-            _intersect(width, valid, scene, ray, args.ctypes.data if coherent else 0)
+            _load_packet(ray, iray, valid, width, origin, direction, lo, n, jitter32, scale32)
+            coherent = mode == 1 or (mode == 2 and _coherent(ray, width, n, limits))
+            _intersect(width, at[0], scene, at[1], at[2] if coherent else 0)
             for k in range(n):
-                r = order[lo + k] if sorted_ else lo + k
+                r = np.uintp(order[lo + k]) if sorted_ else np.uintp(lo + k)
                 hit = iray[_GEOM * width + k] != _INVALID
                 prim[r] = iray[_PRIM * width + k] if hit else -1
                 if want:
@@ -146,7 +159,7 @@ def _make_loops(width):
 
     @numba.njit(nogil=True, cache=True)
     def fused(scene, origin, direction, order, faces, vertices, corners, ulps, margin, scale, jitter, limits,
-              index, t, point, normal, mask, front, status, flagged_rows):
+              index, t, pn, mask, front, status, flagged_rows):
         """Per ray: Embree's face (-1: miss), then on it in the caller's precision the
         distance t to its plane, the point, the unit normal and the side (front: the ray
         meets the side the normal points to). A hit clearly inside the face (barycentric
@@ -156,6 +169,8 @@ def _make_loops(width):
         rejects it and the ray passes inside the face too near its start (the surface it
         leaves), 2 where it passes outside (its `mask` false; the caller settles both). A
         miss: t = inf, point = origin, normal 0, mask and front False, status 0.
+        `origin`, `direction` are flat (3 numbers a ray), `pn` too: the point then the
+        normal of each ray (6 numbers; Odak's [m, 2, 3] layout).
         The rays whose status is not 0 are written to `flagged_rows` (as long as the
         rays), their number returned: no pass over `status` is needed to find them.
         `faces [F, 16]`: see `face_rows`. `mask` must come all True and `status` all 0:
@@ -163,10 +178,13 @@ def _make_loops(width):
         fewer per array and ray, where the rays are sorted). Embree is asked `width` rays
         at a time (4, 8 or 16)."""
         ray, iray, valid, args = _buffers(width)
+        jitter32, scale32 = np.float32(jitter), np.float32(scale)  # (see _load_packet)
+        at = (valid.ctypes.data, ray.ctypes.data, args.ctypes.data)  # (see _intersect)
+        mode = limits[4]  # which packets go together: 0 none, 1 all, 2 as `_coherent` says
         sorted_ = order.shape[0] > 0
         if sorted_:  # the rays in that order, read once (independent loads overlap)
             origin, direction = _gather(origin, order), _gather(direction, order)
-        m = origin.shape[0]
+        m = origin.shape[0] // 3
         reach_k = margin / (1.0 - margin)
         flagged = 0
         found = np.empty(min(m, FUSED_CHUNK), np.int64)
@@ -177,20 +195,22 @@ def _make_loops(width):
             stop = min(m, start + FUSED_CHUNK)
             for lo in range(start, stop, width):
                 n = min(width, stop - lo)
-                coherent = _load_packet(ray, iray, valid, width, origin, direction, lo, n, jitter, scale, limits)
-                _intersect(width, valid, scene, ray, args.ctypes.data if coherent else 0)
+                _load_packet(ray, iray, valid, width, origin, direction, lo, n, jitter32, scale32)
+                coherent = mode == 1 or (mode == 2 and _coherent(ray, width, n, limits))
+                _intersect(width, at[0], scene, at[1], at[2] if coherent else 0)
                 for k in range(n):
                     found[lo - start + k] = iray[_PRIM * width + k] if iray[_GEOM * width + k] != _INVALID else -1
             for j in range(start, stop):
-                r = order[j] if sorted_ else j
-                ox, oy, oz = origin[j, 0], origin[j, 1], origin[j, 2]
-                dx, dy, dz = direction[j, 0], direction[j, 1], direction[j, 2]
-                f = found[j - start]
+                r = np.uintp(order[j]) if sorted_ else np.uintp(j)
+                a = np.uintp(j) * _3
+                ox, oy, oz = origin[a], origin[a + _1], origin[a + _2]
+                dx, dy, dz = direction[a], direction[a + _1], direction[a + _2]
+                f = found[np.uintp(j - start)]
                 if f < 0:
-                    _put_miss(r, ox, oy, oz, index, t, point, normal, mask, front)
+                    _put_miss(r, ox, oy, oz, index, t, pn, mask, front)
                     continue
-                row = faces[f]
-                tt, px, py, pz = _put_hit(r, f, ox, oy, oz, dx, dy, dz, row, index, t, point, normal, mask, front)
+                row = faces[np.uintp(f)]
+                tt, px, py, pz = _put_hit(r, f, ox, oy, oz, dx, dy, dz, row, index, t, pn, mask, front)
                 wx, wy, wz = px - row[0], py - row[1], pz - row[2]
                 u = wx * row[6] + wy * row[7] + wz * row[8]
                 v = wx * row[9] + wy * row[10] + wz * row[11]
@@ -212,13 +232,15 @@ def _make_loops(width):
         """The share of coherent packets of `width` rays among `samples` packets spread
         over the rays."""
         ray, iray, valid, _ = _buffers(width)
-        m = origin.shape[0]
+        m = origin.shape[0] // 3
         packs = (m + width - 1) // width
         step = max(1, packs // samples)
         seen = hits = 0
         for p in range(0, packs, step):
             lo = p * width
-            hits += _load_packet(ray, iray, valid, width, origin, direction, lo, min(width, m - lo), 0.0, 0.0, limits)
+            n = min(width, m - lo)
+            _load_packet(ray, iray, valid, width, origin, direction, lo, n, np.float32(0.0), np.float32(0.0))
+            hits += _coherent(ray, width, n, limits)
             seen += 1
         return hits / max(seen, 1)
 
@@ -226,44 +248,49 @@ def _make_loops(width):
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _put_hit(r, f, ox, oy, oz, dx, dy, dz, row, index, t, point, normal, mask, front):
-    """Row r of the hit record for face f (its `face_rows` row): t to its plane, the
-    point, the unit normal, the side, as `triangles.second_phase` computes them; the
-    kernel's verdict is the caller's (its `mask`, left as it is). Returns (t, point)."""
+def _put_hit(r, f, ox, oy, oz, dx, dy, dz, row, index, t, pn, mask, front):
+    """Row r (unsigned) of the hit record for face f (its `face_rows` row): t to its
+    plane, the point and the unit normal (`pn`, flat: 6 numbers a ray), the side, as
+    `triangles.second_phase` computes them; the kernel's verdict is the caller's (its
+    `mask`, left as it is). Returns (t, point)."""
     index[r] = f
     den = row[3] * dx + row[4] * dy + row[5] * dz
     num = row[3] * (row[0] - ox) + row[4] * (row[1] - oy) + row[5] * (row[2] - oz)
     tt = num / den if den != 0 else den  # 0 in the rays' dtype (the kernel decides)
     px, py, pz = ox + tt * dx, oy + tt * dy, oz + tt * dz
     t[r] = tt
-    point[r, 0], point[r, 1], point[r, 2] = px, py, pz
-    normal[r, 0], normal[r, 1], normal[r, 2] = row[12], row[13], row[14]
+    at = r * _6
+    pn[at], pn[at + _1], pn[at + _2] = px, py, pz
+    pn[at + _3], pn[at + _4], pn[at + _5] = row[12], row[13], row[14]
     front[r] = den < 0
     return tt, px, py, pz
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _put_miss(r, ox, oy, oz, index, t, point, normal, mask, front):
-    """Row r of the hit record for a miss: t = inf, the point at the start, normal 0."""
+def _put_miss(r, ox, oy, oz, index, t, pn, mask, front):
+    """Row r (unsigned) of the hit record for a miss: t = inf, the point at the start,
+    normal 0."""
     index[r] = -1
     t[r] = np.inf
-    point[r, 0], point[r, 1], point[r, 2] = ox, oy, oz
-    normal[r, 0], normal[r, 1], normal[r, 2] = 0.0, 0.0, 0.0
+    at = r * _6
+    pn[at], pn[at + _1], pn[at + _2] = ox, oy, oz
+    pn[at + _3], pn[at + _4], pn[at + _5] = 0.0, 0.0, 0.0
     mask[r] = False
     front[r] = False
 
 
 @numba.njit(nogil=True, cache=True)
-def _put_rows(rows, found, origin, direction, faces, index, t, point, normal, mask, front):
-    """The hit record's `rows` rewritten for their faces `found` (-1: a miss)."""
+def _put_rows(rows, found, origin, direction, faces, index, t, pn, mask, front):
+    """The hit record's `rows` rewritten for their faces `found` (-1: a miss); `pn` as
+    in `fused` (flat), `origin` and `direction` [m, 3]."""
     for i in range(rows.shape[0]):
-        r, f = rows[i], found[i]
+        r, f = np.uintp(rows[i]), found[i]
         ox, oy, oz = origin[r, 0], origin[r, 1], origin[r, 2]
         if f < 0:
-            _put_miss(r, ox, oy, oz, index, t, point, normal, mask, front)
+            _put_miss(r, ox, oy, oz, index, t, pn, mask, front)
         else:
-            _put_hit(r, f, ox, oy, oz, direction[r, 0], direction[r, 1], direction[r, 2], faces[f], index, t, point,
-                     normal, mask, front)
+            _put_hit(r, f, ox, oy, oz, direction[r, 0], direction[r, 1], direction[r, 2], faces[np.uintp(f)], index, t,
+                     pn, mask, front)
             mask[r] = True
 
 
@@ -288,6 +315,26 @@ def _ring_nearest(rows, origin, direction, vertices, corners, ulps, welded, offs
                 if hit and (tt < near_t or (tt == near_t and f < found[i])):
                     near_t, found[i] = tt, f
     return found
+
+
+@numba.njit(nogil=True, cache=True)
+def _settle_side(rows, origin, direction, vertices, corners, ulps, welded, offsets, around, centre, radius, faces,
+                 index, t, pn, mask, front, pairs, few):
+    """`Mesh._settle_side` in one call: for the `rows` whose ray passes just outside its
+    Embree face (`fused`'s status 2), the nearest face around it (`_ring_nearest`); for
+    those it leaves, if they are few enough (`embree.by_spheres`: rows x faces at most
+    `pairs`, or at most `few` faces), the nearest of all faces (`_nearest_all`). The
+    records are rewritten for the faces found (`_put_rows`, on `fused`'s record and
+    `faces`' rows). Returns the rows left for the BVH's exact search."""
+    found = _ring_nearest(rows, origin, direction, vertices, corners, ulps, welded, offsets, around, index)
+    ringed = found >= 0
+    _put_rows(rows[ringed], found[ringed], origin, direction, faces, index, t, pn, mask, front)
+    left = rows[~ringed]
+    if left.shape[0] and (left.shape[0] * corners.shape[0] <= pairs or corners.shape[0] <= few):
+        found = _nearest_all(origin, direction, left, vertices, corners, ulps, centre, radius)
+        _put_rows(left, found, origin, direction, faces, index, t, pn, mask, front)
+        return left[:0]
+    return left
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
@@ -360,19 +407,21 @@ def _nearest_of(origin, direction, vertices, corners, ulps, choices):
 
 
 @numba.njit(nogil=True, cache=True)
-def _nearest_all(origin, direction, vertices, corners, ulps, centre, radius):
-    """The kernel's nearest face per ray (-1: none), ties to the lowest index, testing
+def _nearest_all(origin, direction, rows, vertices, corners, ulps, centre, radius):
+    """The kernel's nearest face for each ray of `rows` (-1: none), ties to the lowest
+    index, testing
     the faces whose bounding sphere (`centre`, `radius`, widened) the ray's line meets
     in front of its start or around it. The spheres are tested first for all faces, in
     a loop with no branch (vectorized: 3 to 4 times faster than testing face by face)."""
-    best = np.full(origin.shape[0], -1, np.int64)
+    best = np.full(rows.shape[0], -1, np.int64)
     count = corners.shape[0]
     cx, cy, cz = centre[:, 0].copy(), centre[:, 1].copy(), centre[:, 2].copy()
     r2 = radius * radius
     keep = np.empty(count, np.bool_)
-    for i in range(origin.shape[0]):
-        ox, oy, oz = origin[i, 0], origin[i, 1], origin[i, 2]
-        dx, dy, dz = direction[i, 0], direction[i, 1], direction[i, 2]
+    for i in range(rows.shape[0]):
+        r = rows[i]
+        ox, oy, oz = origin[r, 0], origin[r, 1], origin[r, 2]
+        dx, dy, dz = direction[r, 0], direction[r, 1], direction[r, 2]
         length = np.sqrt(dx * dx + dy * dy + dz * dz)
         ux, uy, uz = dx / length, dy / length, dz / length
         for f in range(count):
@@ -391,10 +440,11 @@ def _nearest_all(origin, direction, vertices, corners, ulps, centre, radius):
 
 @numba.njit(nogil=True, cache=True)
 def _gather(a, order):
-    out = np.empty((order.shape[0], 3), a.dtype)
+    """The rows `order` of the flat rows of 3 `a`, flat."""
+    out = np.empty(3 * order.shape[0], a.dtype)
     for i in range(order.shape[0]):
-        r = order[i]
-        out[i, 0], out[i, 1], out[i, 2] = a[r, 0], a[r, 1], a[r, 2]
+        r, j = np.uintp(order[i]) * _3, np.uintp(i) * _3
+        out[j], out[j + _1], out[j + _2] = a[r], a[r + _1], a[r + _2]
     return out
 
 

@@ -211,8 +211,8 @@ class EmbreeIndex:
 
     def intersect(self, origin, direction, faces, vertices, corners, margin, out):
         """Embree's face per ray, the second phase and the kernel where it is needed, in
-        one pass (`_compiled.for_width`'s `fused`): fills `out` = (index, t, point,
-        normal, mask, front, status), numpy arrays; `faces` is `packets.face_rows` of the
+        one pass (`_compiled.for_width`'s `fused`): fills `out` = (index, t, points and
+        normals `[m, 6]`, mask, front, status), numpy arrays; `faces` is `packets.face_rows` of the
         mesh in the rays' dtype, `vertices` its vertices in that dtype and `corners` its
         faces (tensors). Returns the rows whose status is not 0 (int64, ascending)."""
         o, d, rows = origin.contiguous().numpy(), direction.contiguous().numpy(), faces.numpy()
@@ -350,10 +350,16 @@ def _exact_search(mesh, origin, direction, packed=False):
     return mesh.bvh(origin.dtype).search(origin, direction)
 
 
+# `_exact_search` tests every face's bounding sphere for at most SPHERE_PAIRS rays x
+# faces, or on meshes of at most SPHERE_FACES faces; else it asks the BVH.
+SPHERE_PAIRS = 1 << 24
+SPHERE_FACES = 64
+
+
 def by_spheres(rays, faces):
     """Whether `_exact_search` tests every face's bounding sphere for these many rays
     (else it asks the BVH)."""
-    return rays * faces <= (1 << 24) or faces <= 64
+    return rays * faces <= SPHERE_PAIRS or faces <= SPHERE_FACES
 
 
 def sphere_filtered_search(origin, direction, triangles, centre, radius, tile=1 << 22):

@@ -187,7 +187,8 @@ class PacketScene:
         faces, of which at most half of the sample's packets are coherent, `_morton_order`
         (rays that enter the mesh's box near each other, going the same way,
         together), which keeps the hierarchy's nodes in cache."""
-        share = self.loops.coherent_share(origin, direction, self.limits(2), 256) if origin.shape[0] else 0.0
+        share = self.loops.coherent_share(origin.reshape(-1), direction.reshape(-1), self.limits(2), 256) \
+            if origin.shape[0] else 0.0
         mode = 1 if share >= 0.9 else 0 if share <= 0.1 else 2
         if TOGETHER is not None:
             mode = int(TOGETHER)
@@ -203,15 +204,19 @@ class PacketScene:
         `order` and `limits` from `plan` (an empty order: as they come); with `jitter` > 0
         each ray starts `jitter * max(|origin|_inf, scale)` sideways."""
         want = tfar is not None
-        self.loops.query(self.scene, origin, direction, order, prim,
+        self.loops.query(self.scene, origin.reshape(-1), direction.reshape(-1), order, prim,
                          tfar if want else np.empty(0, np.float32), want, float(jitter), float(scale), limits)
 
     def intersect(self, origin, direction, order, limits, faces, vertices, corners, ulps, margin, scale, jitter, out):
         """The query and the second phase, the kernel where it is needed, in one pass:
-        see `_compiled.for_width`'s `fused` (`out` its record, status and flagged rows).
+        see `_compiled.for_width`'s `fused`. `out`: its record (index, t, the points and
+        normals as `[m, 6]`, C-contiguous, mask, front), status and flagged rows.
         Returns the number of flagged rows."""
-        return self.loops.fused(self.scene, origin, direction, order, faces, vertices, corners, ulps, float(margin),
-                         float(scale), float(jitter), limits, *out)
+        index, t, pn, *rest = out
+        flat = pn.view()
+        flat.shape = (-1,)  # (a view, or numpy's error: never a copy that would be lost)
+        return self.loops.fused(self.scene, origin.reshape(-1), direction.reshape(-1), order, faces, vertices, corners,
+                                ulps, float(margin), float(scale), float(jitter), limits, index, t, flat, *rest)
 
     def limits(self, mode=None):
         """`_coherent`'s limits: COHERENT_ANGLE, COHERENT_WIDTH, COHERENT_SPREAD,
@@ -236,7 +241,7 @@ def nearest_of(origin, direction, vertices, corners, choices):
 def nearest_all(origin, direction, vertices, corners, centre, radius):
     """`_nearest_all` on tensors: the kernel's nearest face per ray, compiled."""
     return torch.from_numpy(_k._nearest_all(origin.contiguous().numpy(), direction.contiguous().numpy(),
-                                         vertices.contiguous().numpy(), corners.contiguous().numpy(), _ulps(vertices),
+                                         np.arange(origin.shape[0]), vertices.contiguous().numpy(), corners.contiguous().numpy(), _ulps(vertices),
                                          centre.contiguous().numpy(), radius.contiguous().numpy()))
 
 

@@ -33,12 +33,14 @@ the exact torch search. What Embree finds to miss everything is a miss: this dif
 from the torch search only for rays within those few units in the last place of a
 mesh's outline (boundary edges, grazing silhouettes).
 """
+from types import SimpleNamespace
+
 import numpy as np
 import torch
 
 from .. import _checks, kernels
 from ..accel.bvh import TorchBVH, brute_force_search
-from ..accel.embree import EmbreeIndex, by_spheres, embree_available, settle
+from ..accel.embree import SPHERE_FACES, SPHERE_PAIRS, EmbreeIndex, embree_available, settle
 from ..accel import packets
 from ..accel.packets import face_rows
 from ..ray import Hit, Rays
@@ -298,32 +300,35 @@ class Mesh(Surface):
             hit, rows, near = _fused_forward(self, index, origin.detach(), direction.detach(), vertices.detach(), out)
         return self._settle(hit, rays, vertices, rows, near, packed=True) if rows.numel() else hit
 
-    def _settle_side(self, origin, direction, vertices, hit, rows):
-        """`embree.settle` for `rows` of the record `hit` (numpy views; no gradients) whose
-        ray passes just outside its Embree face, compiled: the ring search
-        (`_compiled._ring_nearest`), then for the rows it leaves the exact search where
-        `embree._exact_search` makes it by bounding spheres; the records are mended in
-        place (`_compiled._put_rows`). The rows left for the BVH's search come back."""
+    def _settle_side(self, origin, direction, vertices, hit, pn, rows):
+        """`embree.settle` for `rows` of the record `hit` (numpy views; no gradients; its
+        points and normals are the flat numpy array `pn`, 6 numbers a ray) whose ray
+        passes just outside its Embree face, compiled in one call
+        (`_compiled._settle_side`): the ring search, then for the rows it leaves the
+        exact search where `embree._exact_search` makes it by bounding spheres; the
+        records are mended in place. The rows left for the BVH's search come back."""
         if not rows.size:
             return rows
-        k = packets.compiled()
-        offsets, around = self.rings()
-        table = self._cached(("rows", vertices.dtype), lambda: face_rows(*self.face_table(vertices.dtype))).numpy()
-        o, d, v = origin.contiguous().numpy(), direction.contiguous().numpy(), vertices.contiguous().numpy()
-        faces, record = self.faces.numpy(), [getattr(hit, n).numpy() for n in ("index", "t", "point", "normal",
-                                                                             "mask", "front")]
-        ulps = packets._ulps(vertices)
-        found = k._ring_nearest(rows, o, d, v, faces, ulps, self.welded_faces().numpy(), offsets.numpy(),
-                                around.numpy(), record[0])
-        ringed = found >= 0
-        k._put_rows(rows[ringed], found[ringed], o, d, table, *record)
-        left = rows[~ringed]
-        if left.size and by_spheres(left.size, len(self)):
-            centre, radius = self.bounding_spheres(vertices.dtype)
-            found = k._nearest_all(o[left], d[left], v, faces, ulps, centre.numpy(), radius.numpy())
-            k._put_rows(left, found, o, d, table, *record)
-            return left[:0]
-        return left
+        b = self._settle_arrays(vertices.dtype)
+        o, d = origin.contiguous().numpy(), direction.contiguous().numpy()
+        return packets.compiled()._settle_side(
+            rows, o, d, b.vertices, b.faces, b.ulps, b.welded, b.offsets, b.around, b.centre, b.radius, b.table,
+            hit.index.numpy(), hit.t.numpy(), pn, hit.mask.numpy(), hit.front.numpy(), SPHERE_PAIRS, SPHERE_FACES)
+
+    def _settle_arrays(self, dtype):
+        """What `_settle_side` reads, as numpy arrays in `dtype` (built on first use): the
+        vertices, faces, welded faces, rings, bounding spheres, face rows and the
+        kernel's self-hit bound."""
+        def build():
+            offsets, around = self.rings()
+            centre, radius = self.bounding_spheres(dtype)
+            v = self.vertices.detach().to(dtype).contiguous()
+            table = self._cached(("rows", dtype), lambda: face_rows(*self.face_table(dtype)))
+            return SimpleNamespace(vertices=v.numpy(), faces=self.faces.contiguous().numpy(), ulps=packets._ulps(v),
+                                   welded=self.welded_faces().contiguous().numpy(), offsets=offsets.numpy(),
+                                   around=around.numpy(), centre=centre.contiguous().numpy(),
+                                   radius=radius.contiguous().numpy(), table=table.numpy())
+        return self._cached(("settle", dtype), build)
 
 
 def _fused_forward(mesh, index, origin, direction, vertices, out=None):
@@ -332,24 +337,30 @@ def _fused_forward(mesh, index, origin, direction, vertices, out=None):
     its start (`near`; see `_compiled.for_width`'s `fused`). Points and normals are
     written into `out [m, 2, 3]` if given."""
     m, dtype = origin.shape[0], origin.dtype
-    if out is None:
-        out = torch.empty(m, 2, 3, dtype=dtype)
+    # the points and normals are written in Odak's layout [m, 2, 3], contiguous: into
+    # `out` where it is, else into a buffer copied into `out` at the end
+    work = out if out is not None and out.is_contiguous() else torch.empty(m, 2, 3, dtype=dtype)
+    pn = work.numpy().reshape(m, 6)
     # mask all True and status all 0 to start with (see `_compiled.for_width`), by numpy
     # on this thread (a torch fill this long would wake its OpenMP workers)
-    hit = Hit(torch.empty(m, dtype=dtype), out[:, 0], out[:, 1], torch.from_numpy(np.ones(m, np.bool_)),
+    hit = Hit(torch.empty(m, dtype=dtype), work[:, 0], work[:, 1], torch.from_numpy(np.ones(m, np.bool_)),
               torch.empty(m, dtype=torch.bool), torch.empty(m, dtype=torch.long))
-    arrays = [x.numpy() for x in (hit.index, hit.t, hit.point, hit.normal, hit.mask, hit.front)] + [np.zeros(m, np.int8)]
+    status = np.zeros(m, np.int8)
+    arrays = [hit.index.numpy(), hit.t.numpy(), pn, hit.mask.numpy(), hit.front.numpy(), status]
     table = mesh._cached(("rows", dtype), lambda: face_rows(*mesh.face_table(dtype)))
     rows = index.intersect(origin, direction, table, vertices, mesh.faces, CHECK_MARGIN, arrays)
-    near = arrays[-1][rows] == 1
+    near = status[rows] == 1
     if rows.size > near.sum():
         # the rays just outside their face, settled here (compiled; their records mended
         # in place, so that `_FusedHit` saves the final faces and distances); the rays that
         # this leaves, and those near their start, are left for `Mesh._settle`
-        left = mesh._settle_side(origin, direction, vertices, hit, rows[~near])
+        left = mesh._settle_side(origin, direction, vertices, hit, pn.reshape(-1), rows[~near])
         keep = near.copy()
         keep[np.searchsorted(rows, left)] = True
         rows, near = rows[keep], near[keep]
+    if work is not out and out is not None:
+        out.copy_(work)
+        hit.point, hit.normal = out[:, 0], out[:, 1]
     return hit, torch.from_numpy(rows), torch.from_numpy(near)
 
 
