@@ -18,9 +18,11 @@ Everything is float32 (Embree, under both, is float32). Per case:
     `Mesh(vertices, faces).intersect(rays)` under torch.no_grad(). Mitsuba:
     `scene.ray_intersect(ray)` (its full surface interaction), then `dr.eval(si.t,
     si.prim_index)`; and `scene.ray_intersect_preliminary(ray)` (t and primitive only).
+    The project again with `Mesh.distance(rays)`: t and the face only, as read back
+    here (no points, normals or sides).
   - forward + backward, gradient of the sum of t over the hits with respect to the
     vertices. The project: `Mesh(vertices.requires_grad_(), faces).intersect(rays)`, then
-    `torch.where(hit.mask, hit.t, 0).sum().backward()`. Mitsuba: `dr.enable_grad` on the
+    `torch.where(hit.mask, hit.t, 0).sum().backward()`; and the same by `distance`. Mitsuba: `dr.enable_grad` on the
     mesh's vertex positions (`mi.traverse(scene)`, once, so its BVH is not rebuilt in the
     rounds), `scene.ray_intersect(ray)`, `dr.backward(dr.sum(dr.select(si.is_valid(),
     si.t, 0)))`, `dr.eval` of the gradient.
@@ -73,6 +75,15 @@ from bench_mesh import render_scene  # noqa: E402
 from peer import Peer, rounds  # noqa: E402  (benchmarks/, the script's folder)
 
 REST = 0.2  # seconds between cases: worker threads of the case before stop spinning
+# The project's passes (what they call) and the Mitsuba pass each is compared with.
+OURS = {"forward": "forward (`intersect`)", "forward, distance": "forward (`distance`: t and index)",
+        "forward + backward": "forward + backward (`intersect`)",
+        "forward + backward, distance": "forward + backward (`distance`)"}
+PASSES = [("forward", "forward", "`ray_intersect`"), ("forward", "forward, preliminary", "`ray_intersect_preliminary`"),
+          ("forward, distance", "forward", "`ray_intersect`"),
+          ("forward, distance", "forward, preliminary", "`ray_intersect_preliminary`"),
+          ("forward + backward", "forward + backward", "`ray_intersect` + `dr.backward`"),
+          ("forward + backward, distance", "forward + backward", "`ray_intersect` + `dr.backward`")]
 
 MITSUBA_CHILD = r'''
 import json, sys, time
@@ -270,8 +281,19 @@ def main():
                 hit = grad_mesh.intersect(rays)
                 torch.where(hit.mask, hit.t, 0.0).sum().backward()
 
+            def distance(mesh=mesh, rays=rays):
+                with torch.no_grad():
+                    mesh.distance(rays)
+
+            def distance_backward(grad_mesh=grad_mesh, leaf=leaf, rays=rays):
+                leaf.grad = None
+                t, index = grad_mesh.distance(rays)
+                torch.where(index >= 0, t, 0.0).sum().backward()
+
             fns[(name, "forward", "project")] = forward
             fns[(name, "forward + backward", "project")] = forward_backward
+            fns[(name, "forward, distance", "project")] = distance
+            fns[(name, "forward + backward, distance", "project")] = distance_backward
             if peer:
                 for what, label in (("forward", "forward"), ("preliminary", "forward, preliminary"),
                                     ("backward", "forward + backward")):
@@ -283,9 +305,8 @@ def main():
         print("|---|---|---|---|---|---|---|")
         for name, info in report["cases"].items():
             m = info["rays"]
-            rows = [("forward", "forward", "`ray_intersect`"), ("forward", "forward, preliminary", "`ray_intersect_preliminary`"),
-                    ("forward + backward", "forward + backward", "`ray_intersect` + `dr.backward`")]
-            for ours_key, theirs_key, how in rows if peer else rows[::2]:
+            firsts = [p for i, p in enumerate(PASSES) if p[0] not in [q[0] for q in PASSES[:i]]]
+            for ours_key, theirs_key, how in PASSES if peer else firsts:
                 ours = best[(name, ours_key, "project")]
                 theirs = best.get((name, theirs_key, "mitsuba"))
                 info[f"project {ours_key} s"] = ours
@@ -294,7 +315,7 @@ def main():
                 label = f"{name} ({info['triangles']:,} triangles, {m:,} rays)"
                 their_cells = (f"{theirs * 1e3:.1f} ms ({how})", f"{m / theirs / 1e6:.2f} M", f"**{ours / theirs:.2f}x**") \
                     if theirs is not None else ("-", "-", "-")
-                print(f"| {label} | {ours_key if theirs_key != 'forward, preliminary' else theirs_key} | {ours * 1e3:.1f} ms | "
+                print(f"| {label} | {OURS[ours_key]} | {ours * 1e3:.1f} ms | "
                       f"{m / ours / 1e6:.2f} M | " + " | ".join(their_cells) + " |")
 
         if peer and args.pairs:
@@ -304,8 +325,7 @@ def main():
             # 1.6x from minute to minute, which a best-of-blocks figure does not cancel)
             print(f"\nPaired calls (project / Mitsuba, {args.pairs} pairs per pass: median [quartiles]):")
             for name, info in report["cases"].items():
-                for ours_key, theirs_key in (("forward", "forward"), ("forward", "forward, preliminary"),
-                                             ("forward + backward", "forward + backward")):
+                for ours_key, theirs_key, _ in PASSES:
                     ours_fn, theirs_fn = fns[(name, ours_key, "project")], fns[(name, theirs_key, "mitsuba")]
                     ratios = []
                     for _ in range(args.pairs):
@@ -314,8 +334,8 @@ def main():
                         ours = time.perf_counter() - start
                         ratios.append(ours / theirs_fn())
                     q1, q2, q3 = np.percentile(ratios, [25, 50, 75])
-                    info[f"paired {theirs_key}"] = dict(median=q2, quartiles=(q1, q3), pairs=args.pairs)
-                    print(f"  {name}, {theirs_key}: **{q2:.2f}x** [{q1:.2f}, {q3:.2f}]")
+                    info[f"paired {ours_key} / {theirs_key}"] = dict(median=q2, quartiles=(q1, q3), pairs=args.pairs)
+                    print(f"  {name}, {OURS[ours_key]} / {theirs_key}: **{q2:.2f}x** [{q1:.2f}, {q3:.2f}]")
 
         if peer:
             print("\nAgreement (forward, Mitsuba's ray_intersect):")

@@ -254,7 +254,7 @@ def test_the_compiled_ring_settle_gives_the_torch_settle_s_record(dtype, soup, m
     seen = spy_on_settle_side(monkeypatch)
     with torch.no_grad():
         compiled = mesh.intersect(rays)
-        monkeypatch.setattr(Mesh, "_settle_side", lambda self, origin, direction, vertices, hit, pn, rows: rows)
+        monkeypatch.setattr(Mesh, "_settle_side", unsettled)
         by_torch = mesh.intersect(rays)
     assert seen[0] > 100  # the case under test happens
     for name in ("t", "normal", "mask", "front", "index"):
@@ -266,13 +266,19 @@ def test_the_compiled_ring_settle_gives_the_torch_settle_s_record(dtype, soup, m
     assert float((compiled.point.double() - targets).abs().max()) < tol
 
 
+def unsettled(self, origin, direction, vertices, record, rows, status):
+    """`Mesh._settle_side` settling none of the rows (all left for the torch settle)."""
+    return rows, status[rows] == 1
+
+
 def spy_on_settle_side(monkeypatch):
-    """How many rows each call of `Mesh._settle_side` gets (a list, filled as it runs)."""
+    """How many rows (whose ray passes just outside its face) each call of
+    `Mesh._settle_side` gets (a list, filled as it runs)."""
     seen, real = [], Mesh._settle_side
 
-    def spy(self, origin, direction, vertices, hit, pn, rows):
-        seen.append(len(rows))
-        return real(self, origin, direction, vertices, hit, pn, rows)
+    def spy(self, origin, direction, vertices, record, rows, status):
+        seen.append(int((status[rows] == 2).sum()))
+        return real(self, origin, direction, vertices, record, rows, status)
     monkeypatch.setattr(Mesh, "_settle_side", spy)
     return seen
 
@@ -294,7 +300,7 @@ def test_gradients_through_the_compiled_ring_settle_match_the_torch_settle_s(mon
     seen = spy_on_settle_side(monkeypatch)
     compiled = grads()
     assert seen[0] > 100
-    monkeypatch.setattr(Mesh, "_settle_side", lambda self, origin, direction, vertices, hit, pn, rows: rows)
+    monkeypatch.setattr(Mesh, "_settle_side", unsettled)
     by_torch = grads()
     assert torch.equal(compiled[0].index, by_torch[0].index) and bool(compiled[0].mask.all())
     for a, b in zip(compiled[1:], by_torch[1:]):
@@ -505,3 +511,62 @@ def test_compiled_exact_and_ring_searches_match_the_torch_ones(dtype):
         allowed = half[i][half[i] >= 0]
         best = brute_force_search(o[i:i + 1], d[i:i + 1], mesh.triangles.detach()[allowed])
         assert int(pick[i]) == (int(allowed[best]) if int(best) >= 0 else -1)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_distance_gives_intersect_s_t_and_index(dtype, monkeypatch):
+    """`Mesh.distance` (no points or normals written) against `Mesh.intersect`, bit for
+    bit: rays aimed at a grid's vertices and edges (the compiled side settle, status 2),
+    rays that start on the grid and leave it (the retries of `Mesh._settle`, status 1)
+    and rays that miss; and by the torch BVH."""
+    v, f, o, d, targets = grid_and_edge_rays()
+    g = torch.Generator().manual_seed(21)
+    leave = torch.randn(500, 3, generator=g, dtype=torch.float64)
+    leave[:, 2] = -leave[:, 2].abs() - 0.1  # from a point on the grid back towards the eye
+    on = torch.cat((targets[:250], torch.rand(250, 3, generator=g, dtype=torch.float64) * 1.8 - 0.9))
+    on[:, 2] = 0.0
+    wide = torch.cat((o[:300], torch.tensor([[5.0, 5.0, -3.0]], dtype=torch.float64).expand(300, 3)))
+    away = torch.cat((d[:300], torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64).expand(300, 3)))
+    rays = Rays(torch.cat((o, on, wide)).to(dtype), torch.cat((d, leave / leave.norm(dim=1, keepdim=True),
+                                                                away)).to(dtype))
+    mesh = Mesh(v.to(dtype), f)
+    lean_settles, real = [], Mesh._settle
+
+    def spy(self, hit, *args, **kw):
+        if hit.point is None:
+            lean_settles.append(len(args[2]))
+        return real(self, hit, *args, **kw)
+    monkeypatch.setattr(Mesh, "_settle", spy)
+    with torch.no_grad():
+        hit = mesh.intersect(rays)
+        t, index = mesh.distance(rays)
+    assert lean_settles and lean_settles[0] >= 500  # the leaving rays were settled without points
+    with torch.no_grad():
+        t_bvh, index_bvh = mesh.distance(rays, backend="torch")
+    assert torch.equal(t, hit.t) and torch.equal(index, hit.index)
+    assert t.dtype == dtype and index.dtype == torch.long
+    by_bvh = mesh.intersect(rays, backend="torch")  # (ties on shared edges may go another way)
+    assert torch.equal(index_bvh, by_bvh.index) and torch.equal(t_bvh, by_bvh.t)
+    # every case under test happens: hits, misses, and rays leaving the grid that miss it
+    assert int((index >= 0).sum()) > 500 and int((index < 0).sum()) >= 300
+    assert bool(torch.isinf(t[len(o):len(o) + 500]).all())
+
+
+def test_distance_gradients_are_intersect_s():
+    """Gradients of a weighted sum of `distance`'s t with respect to the vertices,
+    origins and directions equal those through `intersect` (float64, to 1e-12),
+    rays just missing their Embree face (settled in the pass) among them."""
+    v, f, o, d, _ = grid_and_edge_rays()
+    o2, d2 = camera_rays(40)
+    o, d = torch.cat((o, o2 * 0.5)), torch.cat((d, d2))
+    w = torch.randn(len(o), generator=torch.Generator().manual_seed(22), dtype=torch.float64)
+
+    def grads(lean):
+        vv, oo, dd = (x.clone().requires_grad_() for x in (v, o, d))
+        mesh = Mesh(vv, f)
+        t = mesh.distance(Rays(oo, dd))[0] if lean else mesh.intersect(Rays(oo, dd)).t
+        (torch.where(torch.isfinite(t), t, 0.0) * w).sum().backward()
+        return vv.grad, oo.grad, dd.grad
+    for a, b in zip(grads(True), grads(False)):
+        assert float(a.abs().max()) > 0
+        assert torch.allclose(a, b, rtol=1e-12, atol=1e-12)

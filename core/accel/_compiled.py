@@ -125,9 +125,9 @@ _LOOPS = {}
 
 def for_width(width):
     """The loops that fill Embree's packets, compiled for packets of `width` rays (4, 8
-    or 16): `query`, `fused`, `coherent_share`. The width is a constant of each (a
-    closure's: numba unrolls the packet loops, 1.1 times faster than with the width an
-    argument, and its cache keeps one entry per width)."""
+    or 16): `query`, `fused`, `fused_lean` (`_make_fused`), `coherent_share`. The
+    width is a constant of each (a closure's: numba unrolls the packet loops, 1.1 times
+    faster than with the width an argument, and its cache keeps one entry per width)."""
     if width not in _LOOPS:
         _LOOPS[width] = _make_loops(width)
     return _LOOPS[width]
@@ -158,6 +158,31 @@ def _make_loops(width):
                     tfar[r] = ray[_TFAR * width + k] if hit else np.inf
 
     @numba.njit(nogil=True, cache=True)
+    def coherent_share(origin, direction, limits, samples):
+        """The share of coherent packets of `width` rays among `samples` packets spread
+        over the rays."""
+        ray, iray, valid, _ = _buffers(width)
+        m = origin.shape[0] // 3
+        packs = (m + width - 1) // width
+        step = max(1, packs // samples)
+        seen = hits = 0
+        for p in range(0, packs, step):
+            lo = p * width
+            n = min(width, m - lo)
+            _load_packet(ray, iray, valid, width, origin, direction, lo, n, np.float32(0.0), np.float32(0.0))
+            hits += _coherent(ray, width, n, limits)
+            seen += 1
+        return hits / max(seen, 1)
+
+    return SimpleNamespace(query=query, fused=_make_fused(width, True), fused_lean=_make_fused(width, False),
+                           coherent_share=coherent_share)
+
+
+def _make_fused(width, points):
+    """`fused` for packets of `width` rays, writing the points and normals or (`points`
+    False: `fused_lean`, for `Mesh.distance`) not: both constants of the loop."""
+
+    @numba.njit(nogil=True, cache=True)
     def fused(scene, origin, direction, order, faces, vertices, corners, ulps, margin, scale, jitter, limits,
               index, t, pn, mask, front, status, flagged_rows):
         """Per ray: Embree's face (-1: miss), then on it in the caller's precision the
@@ -170,7 +195,7 @@ def _make_loops(width):
         leaves), 2 where it passes outside (its `mask` false; the caller settles both). A
         miss: t = inf, point = origin, normal 0, mask and front False, status 0.
         `origin`, `direction` are flat (3 numbers a ray), `pn` too: the point then the
-        normal of each ray (6 numbers; Odak's [m, 2, 3] layout).
+        normal of each ray (6 numbers; Odak's [m, 2, 3] layout; empty: none written).
         The rays whose status is not 0 are written to `flagged_rows` (as long as the
         rays), their number returned: no pass over `status` is needed to find them.
         `faces [F, 16]`: see `face_rows`. `mask` must come all True and `status` all 0:
@@ -207,10 +232,10 @@ def _make_loops(width):
                 dx, dy, dz = direction[a], direction[a + _1], direction[a + _2]
                 f = found[np.uintp(j - start)]
                 if f < 0:
-                    _put_miss(r, ox, oy, oz, index, t, pn, mask, front)
+                    _put_miss(r, ox, oy, oz, index, t, pn, mask, front, points)
                     continue
                 row = faces[np.uintp(f)]
-                tt, px, py, pz = _put_hit(r, f, ox, oy, oz, dx, dy, dz, row, index, t, pn, mask, front)
+                tt, px, py, pz = _put_hit(r, f, ox, oy, oz, dx, dy, dz, row, index, t, pn, mask, front, points)
                 wx, wy, wz = px - row[0], py - row[1], pz - row[2]
                 u = wx * row[6] + wy * row[7] + wz * row[8]
                 v = wx * row[9] + wy * row[10] + wz * row[11]
@@ -227,54 +252,41 @@ def _make_loops(width):
                     flagged += 1
         return flagged
 
-    @numba.njit(nogil=True, cache=True)
-    def coherent_share(origin, direction, limits, samples):
-        """The share of coherent packets of `width` rays among `samples` packets spread
-        over the rays."""
-        ray, iray, valid, _ = _buffers(width)
-        m = origin.shape[0] // 3
-        packs = (m + width - 1) // width
-        step = max(1, packs // samples)
-        seen = hits = 0
-        for p in range(0, packs, step):
-            lo = p * width
-            n = min(width, m - lo)
-            _load_packet(ray, iray, valid, width, origin, direction, lo, n, np.float32(0.0), np.float32(0.0))
-            hits += _coherent(ray, width, n, limits)
-            seen += 1
-        return hits / max(seen, 1)
-
-    return SimpleNamespace(query=query, fused=fused, coherent_share=coherent_share)
+    return fused
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _put_hit(r, f, ox, oy, oz, dx, dy, dz, row, index, t, pn, mask, front):
+def _put_hit(r, f, ox, oy, oz, dx, dy, dz, row, index, t, pn, mask, front, points):
     """Row r (unsigned) of the hit record for face f (its `face_rows` row): t to its
-    plane, the point and the unit normal (`pn`, flat: 6 numbers a ray), the side, as
-    `triangles.second_phase` computes them; the kernel's verdict is the caller's (its
-    `mask`, left as it is). Returns (t, point)."""
+    plane, the point and the unit normal (`pn`, flat: 6 numbers a ray; only if
+    `points`), the side, as `triangles.second_phase` computes them; the kernel's
+    verdict is the caller's (its `mask`, left as it is). Returns (t, point).
+    In the fused pass `points` is a constant of the loop (a test of `pn`'s size there
+    instead took 1.5 times as long: the loop then compiled to slower code)."""
     index[r] = f
     den = row[3] * dx + row[4] * dy + row[5] * dz
     num = row[3] * (row[0] - ox) + row[4] * (row[1] - oy) + row[5] * (row[2] - oz)
     tt = num / den if den != 0 else den  # 0 in the rays' dtype (the kernel decides)
     px, py, pz = ox + tt * dx, oy + tt * dy, oz + tt * dz
     t[r] = tt
-    at = r * _6
-    pn[at], pn[at + _1], pn[at + _2] = px, py, pz
-    pn[at + _3], pn[at + _4], pn[at + _5] = row[12], row[13], row[14]
+    if points:
+        at = r * _6
+        pn[at], pn[at + _1], pn[at + _2] = px, py, pz
+        pn[at + _3], pn[at + _4], pn[at + _5] = row[12], row[13], row[14]
     front[r] = den < 0
     return tt, px, py, pz
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _put_miss(r, ox, oy, oz, index, t, pn, mask, front):
+def _put_miss(r, ox, oy, oz, index, t, pn, mask, front, points):
     """Row r (unsigned) of the hit record for a miss: t = inf, the point at the start,
-    normal 0."""
+    normal 0 (`points`: see `_put_hit`)."""
     index[r] = -1
     t[r] = np.inf
-    at = r * _6
-    pn[at], pn[at + _1], pn[at + _2] = ox, oy, oz
-    pn[at + _3], pn[at + _4], pn[at + _5] = 0.0, 0.0, 0.0
+    if points:
+        at = r * _6
+        pn[at], pn[at + _1], pn[at + _2] = ox, oy, oz
+        pn[at + _3], pn[at + _4], pn[at + _5] = 0.0, 0.0, 0.0
     mask[r] = False
     front[r] = False
 
@@ -282,15 +294,16 @@ def _put_miss(r, ox, oy, oz, index, t, pn, mask, front):
 @numba.njit(nogil=True, cache=True)
 def _put_rows(rows, found, origin, direction, faces, index, t, pn, mask, front):
     """The hit record's `rows` rewritten for their faces `found` (-1: a miss); `pn` as
-    in `fused` (flat), `origin` and `direction` [m, 3]."""
+    in `fused` (flat; empty: no points or normals), `origin` and `direction` [m, 3]."""
+    points = pn.shape[0] > 0
     for i in range(rows.shape[0]):
         r, f = np.uintp(rows[i]), found[i]
         ox, oy, oz = origin[r, 0], origin[r, 1], origin[r, 2]
         if f < 0:
-            _put_miss(r, ox, oy, oz, index, t, pn, mask, front)
+            _put_miss(r, ox, oy, oz, index, t, pn, mask, front, points)
         else:
             _put_hit(r, f, ox, oy, oz, direction[r, 0], direction[r, 1], direction[r, 2], faces[np.uintp(f)], index, t,
-                     pn, mask, front)
+                     pn, mask, front, points)
             mask[r] = True
 
 
@@ -318,23 +331,35 @@ def _ring_nearest(rows, origin, direction, vertices, corners, ulps, welded, offs
 
 
 @numba.njit(nogil=True, cache=True)
-def _settle_side(rows, origin, direction, vertices, corners, ulps, welded, offsets, around, centre, radius, faces,
-                 index, t, pn, mask, front, pairs, few):
-    """`Mesh._settle_side` in one call: for the `rows` whose ray passes just outside its
-    Embree face (`fused`'s status 2), the nearest face around it (`_ring_nearest`); for
-    those it leaves, if they are few enough (`embree.by_spheres`: rows x faces at most
-    `pairs`, or at most `few` faces), the nearest of all faces (`_nearest_all`). The
-    records are rewritten for the faces found (`_put_rows`, on `fused`'s record and
-    `faces`' rows). Returns the rows left for the BVH's exact search."""
+def _settle_side(flagged, status, origin, direction, vertices, corners, ulps, welded, offsets, around, centre, radius,
+                 group, faces, index, t, pn, mask, front, pairs, few):
+    """`Mesh._settle_side` in one call: among the `flagged` rows (`fused`'s, ascending),
+    for those whose ray passes just outside its Embree face (`status` 2) the nearest
+    face around it (`_ring_nearest`); for those it leaves, if they are few enough
+    (`embree.by_spheres`: rows x faces at most `pairs`, or at most `few` faces), the
+    nearest of all faces (`_nearest_all`). The records are rewritten for the faces
+    found (`_put_rows`, on `fused`'s record and `faces`' rows). Returns the flagged rows
+    left (ascending: those near their start, status 1, and those left for the BVH's
+    exact search) and whether each is near its start."""
+    rows = flagged[status[flagged] == 2]
     found = _ring_nearest(rows, origin, direction, vertices, corners, ulps, welded, offsets, around, index)
     ringed = found >= 0
     _put_rows(rows[ringed], found[ringed], origin, direction, faces, index, t, pn, mask, front)
     left = rows[~ringed]
     if left.shape[0] and (left.shape[0] * corners.shape[0] <= pairs or corners.shape[0] <= few):
-        found = _nearest_all(origin, direction, left, vertices, corners, ulps, centre, radius)
+        found = _nearest_all(origin, direction, left, vertices, corners, ulps, centre, radius, group)
         _put_rows(left, found, origin, direction, faces, index, t, pn, mask, front)
-        return left[:0]
-    return left
+        left = left[:0]
+    keep = np.empty(flagged.shape[0], np.bool_)
+    at = 0  # (`left` is a run of the ascending `flagged`)
+    for i in range(flagged.shape[0]):
+        r = flagged[i]
+        keep[i] = status[r] == 1
+        if at < left.shape[0] and left[at] == r:
+            keep[i] = True
+            at += 1
+    out = flagged[keep]
+    return out, status[out] == 1
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
@@ -407,34 +432,51 @@ def _nearest_of(origin, direction, vertices, corners, ulps, choices):
 
 
 @numba.njit(nogil=True, cache=True)
-def _nearest_all(origin, direction, rows, vertices, corners, ulps, centre, radius):
+def _nearest_all(origin, direction, rows, vertices, corners, ulps, centre, radius, group):
     """The kernel's nearest face for each ray of `rows` (-1: none), ties to the lowest
-    index, testing
-    the faces whose bounding sphere (`centre`, `radius`, widened) the ray's line meets
-    in front of its start or around it. The spheres are tested first for all faces, in
-    a loop with no branch (vectorized: 3 to 4 times faster than testing face by face)."""
+    index, testing the faces whose bounding sphere (`centre`, `radius`, widened) the
+    ray's line meets in front of its start or around it. The faces come in groups of
+    `group.size` faces near each other (runs of `group.members`), each with a sphere
+    enclosing theirs (`group`, see `packets.group_spheres`, float64, tested in
+    float64): a face's sphere is tested
+    only where its group's is met. The groups' spheres are tested first for all
+    groups, in a loop with no branch (vectorized). On the render scene of
+    benchmarks/bench_mitsuba.py (3,201 faces), the 45 rays that pass just outside
+    their Embree face take 0.05 ms, against 0.16 ms testing every face's sphere."""
     best = np.full(rows.shape[0], -1, np.int64)
     count = corners.shape[0]
-    cx, cy, cz = centre[:, 0].copy(), centre[:, 1].copy(), centre[:, 2].copy()
-    r2 = radius * radius
-    keep = np.empty(count, np.bool_)
+    size = group.size
+    gx, gy, gz, gr = group.centre[:, 0].copy(), group.centre[:, 1].copy(), group.centre[:, 2].copy(), group.radius
+    g2 = gr * gr
+    keep = np.empty(gr.shape[0], np.bool_)
     for i in range(rows.shape[0]):
         r = rows[i]
         ox, oy, oz = origin[r, 0], origin[r, 1], origin[r, 2]
         dx, dy, dz = direction[r, 0], direction[r, 1], direction[r, 2]
         length = np.sqrt(dx * dx + dy * dy + dz * dz)
         ux, uy, uz = dx / length, dy / length, dz / length
-        for f in range(count):
-            rx, ry, rz = cx[f] - ox, cy[f] - oy, cz[f] - oz
-            along = rx * ux + ry * uy + rz * uz
-            keep[f] = (rx * rx + ry * ry + rz * rz - along * along <= r2[f]) & (along >= -radius[f])
+        o0, o1, o2 = np.float64(ox), np.float64(oy), np.float64(oz)
+        d0, d1, d2 = np.float64(dx), np.float64(dy), np.float64(dz)
+        w = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        d0, d1, d2 = d0 / w, d1 / w, d2 / w
+        for c in range(gr.shape[0]):
+            rx, ry, rz = gx[c] - o0, gy[c] - o1, gz[c] - o2
+            along = rx * d0 + ry * d1 + rz * d2
+            keep[c] = (rx * rx + ry * ry + rz * rz - along * along <= g2[c]) & (along >= -gr[c])
         near_t = np.inf
-        for f in range(count):
-            if not keep[f]:
+        for c in range(gr.shape[0]):
+            if not keep[c]:
                 continue
-            hit, _, t = _woop_t(ox, oy, oz, dx, dy, dz, vertices, corners[f, 0], corners[f, 1], corners[f, 2], ulps)
-            if hit and (t < near_t or (t == near_t and f < best[i])):
-                near_t, best[i] = t, f
+            for at in range(c * size, min(count, (c + 1) * size)):
+                f = group.members[at]
+                rx, ry, rz = centre[f, 0] - ox, centre[f, 1] - oy, centre[f, 2] - oz
+                along = rx * ux + ry * uy + rz * uz
+                if not (rx * rx + ry * ry + rz * rz - along * along <= radius[f] * radius[f] and along >= -radius[f]):
+                    continue
+                hit, _, t = _woop_t(ox, oy, oz, dx, dy, dz, vertices, corners[f, 0], corners[f, 1], corners[f, 2],
+                                    ulps)
+                if hit and (t < near_t or (t == near_t and f < best[i])):
+                    near_t, best[i] = t, f
     return best
 
 

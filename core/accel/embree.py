@@ -224,9 +224,12 @@ class EmbreeIndex:
             into = np.empty(oo.shape[0] if sl.start is not None else order.shape[0], np.int64)  # (not touched)
             count = self.packets.intersect(oo, dd, order, limits, rows, v, c, ulps, margin, self.scale, JITTER,
                                            [x[sl] for x in out] + [into])
-            flagged.append(into[:count] + (sl.start or 0))
+            # (a share as the rays come gives its rows ascending; a share of sorted rays not)
+            flagged.append((sl.start or 0, into[:count] + sl.start if sl.start else into[:count], sl.start is None))
         self._split(o, d, None, work)
-        return np.sort(np.concatenate(flagged))
+        flagged.sort(key=lambda part: part[0])
+        found = flagged[0][1] if len(flagged) == 1 else np.concatenate([part[1] for part in flagged])
+        return np.sort(found) if flagged[0][2] else found
 
     def backward(self, origin, direction, vertices, faces, index, t, gt, gp, gn, go, gd, gv):
         """`packets.backward` (the gradients of `intersect`'s record, numpy arrays) with the
@@ -345,7 +348,8 @@ def _exact_search(mesh, origin, direction, packed=False):
     if by_spheres(origin.shape[0], len(mesh)):
         centre, radius = mesh.bounding_spheres(origin.dtype)
         if packed:  # the same search, compiled
-            return packets.nearest_all(origin, direction, mesh.vertices.detach().to(origin.dtype), mesh.faces, centre, radius)
+            return packets.nearest_all(origin, direction, mesh.vertices.detach().to(origin.dtype), mesh.faces, centre,
+                                       radius, mesh.group_spheres(origin.dtype))
         return sphere_filtered_search(origin, direction, mesh.triangles.detach().to(origin.dtype), centre, radius)
     return mesh.bvh(origin.dtype).search(origin, direction)
 

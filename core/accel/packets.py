@@ -23,6 +23,7 @@ embreex with the torch second phase, as it also does for queries under `FROM_RAY
 import ctypes
 import glob
 import os
+from collections import namedtuple
 
 import numpy as np
 import torch
@@ -39,8 +40,12 @@ _k = None  # the compiled loops (core.accel._compiled), once loaded
 COHERENT_ANGLE = 0.1
 COHERENT_SPREAD = 0.1
 COHERENT_WIDTH = 0.02
-# None: each query decides as above; True or False: every packet together, or none.
+# None: each query decides as above, from a sample of PLAN_SAMPLES packets spread over
+# its rays (read from memory that the query has not touched yet: 256 of them took 0.1
+# to 0.15 ms on the render scene of benchmarks/bench_mitsuba.py, a 1.2 % of its time);
+# True or False: every packet together, or none.
 TOGETHER = None
+PLAN_SAMPLES = 64
 
 # Rays per packet: None, the widest Embree runs natively here (`width`); or 4, 8 or 16.
 # A width the CPU lacks still works, emulated by Embree ray by ray: rtcIntersect16 on an
@@ -182,12 +187,12 @@ class PacketScene:
     def plan(self, origin, direction):
         """How to trace the rays: `(order, limits)`. `limits` says which packets go
         together (see `limits`): all, none, or each as its own rays say, from a sample of
-        256 packets (at least 90 %, at most 10 % or between coherent). `order` is None (as
-        they come), or, for at least `SORT_BELOW` rays on a mesh of at least `SORT_FACES`
-        faces, of which at most half of the sample's packets are coherent, `_morton_order`
-        (rays that enter the mesh's box near each other, going the same way,
-        together), which keeps the hierarchy's nodes in cache."""
-        share = self.loops.coherent_share(origin.reshape(-1), direction.reshape(-1), self.limits(2), 256) \
+        `PLAN_SAMPLES` packets (at least 90 %, at most 10 % or between coherent). `order`
+        is None (as they come), or, for at least `SORT_BELOW` rays on a mesh of at least
+        `SORT_FACES` faces, of which at most half of the sample's packets are coherent,
+        `_morton_order` (rays that enter the mesh's box near each other, going the same
+        way, together), which keeps the hierarchy's nodes in cache."""
+        share = self.loops.coherent_share(origin.reshape(-1), direction.reshape(-1), self.limits(2), PLAN_SAMPLES) \
             if origin.shape[0] else 0.0
         mode = 1 if share >= 0.9 else 0 if share <= 0.1 else 2
         if TOGETHER is not None:
@@ -210,13 +215,15 @@ class PacketScene:
     def intersect(self, origin, direction, order, limits, faces, vertices, corners, ulps, margin, scale, jitter, out):
         """The query and the second phase, the kernel where it is needed, in one pass:
         see `_compiled.for_width`'s `fused`. `out`: its record (index, t, the points and
-        normals as `[m, 6]`, C-contiguous, mask, front), status and flagged rows.
+        normals as `[m, 6]`, C-contiguous, or empty for none, mask, front), status and
+        flagged rows.
         Returns the number of flagged rows."""
         index, t, pn, *rest = out
         flat = pn.view()
         flat.shape = (-1,)  # (a view, or numpy's error: never a copy that would be lost)
-        return self.loops.fused(self.scene, origin.reshape(-1), direction.reshape(-1), order, faces, vertices, corners,
-                                ulps, float(margin), float(scale), float(jitter), limits, index, t, flat, *rest)
+        fused = self.loops.fused if flat.shape[0] else self.loops.fused_lean  # (no points or normals wanted)
+        return fused(self.scene, origin.reshape(-1), direction.reshape(-1), order, faces, vertices, corners, ulps,
+                     float(margin), float(scale), float(jitter), limits, index, t, flat, *rest)
 
     def limits(self, mode=None):
         """`_coherent`'s limits: COHERENT_ANGLE, COHERENT_WIDTH, COHERENT_SPREAD,
@@ -238,11 +245,62 @@ def nearest_of(origin, direction, vertices, corners, choices):
                                         choices.contiguous().numpy()))
 
 
-def nearest_all(origin, direction, vertices, corners, centre, radius):
-    """`_nearest_all` on tensors: the kernel's nearest face per ray, compiled."""
+def nearest_all(origin, direction, vertices, corners, centre, radius, group=None):
+    """`_nearest_all` on tensors: the kernel's nearest face per ray, compiled; `group`
+    from `group_spheres` (made here if not given)."""
+    centre, radius = centre.contiguous().numpy(), radius.contiguous().numpy()
+    group = group_spheres(centre, radius) if group is None else group
     return torch.from_numpy(_k._nearest_all(origin.contiguous().numpy(), direction.contiguous().numpy(),
-                                         np.arange(origin.shape[0]), vertices.contiguous().numpy(), corners.contiguous().numpy(), _ulps(vertices),
-                                         centre.contiguous().numpy(), radius.contiguous().numpy()))
+                                         np.arange(origin.shape[0]), vertices.contiguous().numpy(),
+                                         corners.contiguous().numpy(), _ulps(vertices), centre, radius, group))
+
+
+# `group_spheres`: faces per group
+GROUP = 32
+GroupSpheres = namedtuple("GroupSpheres", "centre radius size members")
+
+
+def group_spheres(centre, radius, size=GROUP):
+    """The faces in groups of `size` near each other (`members`: the faces in the order
+    of a 30-bit Morton code of their centres, each run of `size` a group) and for each
+    group a sphere (float64) enclosing its faces' bounding spheres `centre [F, 3]`,
+    `radius [F]` (numpy; NaN for a face never hit, which is left out; a group of such
+    faces only is NaN, never met): centred on their centres' mean, reaching the
+    farthest sphere, widened by 1e-6 of its radius and coordinates (beyond float64's
+    rounding of the test, `_compiled._nearest_all`, and the faces' spheres' own
+    rounding to their dtype)."""
+    count = radius.shape[0]
+    finite = np.isfinite(radius) & np.isfinite(centre).all(-1)
+    members = np.argsort(_morton(centre, finite), kind="stable")
+    groups = -(-count // size)
+    c = np.full((groups * size, 3), np.nan)
+    r = np.full(groups * size, np.nan)
+    c[:count], r[:count] = centre[members], radius[members]
+    c, r = c.reshape(groups, size, 3), r.reshape(groups, size)
+    ok = np.isfinite(r) & np.isfinite(c).all(-1)
+    n = ok.sum(1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(ok[..., None], c, 0.0).sum(1) / n[:, None]
+        reach = np.where(ok, np.linalg.norm(c - mean[:, None], axis=-1) + r, -np.inf).max(1, initial=-np.inf)
+    reach = reach * (1 + 1e-6) + 1e-6 * np.abs(mean).max(-1, initial=0.0)
+    mean[n == 0], reach[n == 0] = np.nan, np.nan
+    return GroupSpheres(np.ascontiguousarray(mean), np.ascontiguousarray(reach), size, members.astype(np.int64))
+
+
+def _morton(points, finite):
+    """A 30-bit Morton code of each of `points [F, 3]` in their box (10 bits an axis);
+    the points that are not `finite` last."""
+    code = np.full(points.shape[0], 1 << 30, np.int64)
+    if finite.any():
+        p = points[finite].astype(np.float64)
+        lo, hi = p.min(0), p.max(0)
+        cells = ((p - lo) / np.where(hi > lo, hi - lo, 1.0) * 1023.999).astype(np.int64)
+        key = np.zeros(p.shape[0], np.int64)
+        for bit in range(10):
+            for axis in range(3):
+                key |= ((cells[:, axis] >> bit) & 1) << (3 * bit + axis)
+        code[finite] = key
+    return code
 
 
 _ULPS = {}

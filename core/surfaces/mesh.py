@@ -209,12 +209,29 @@ class Mesh(Surface):
             return centre, radius  # NaN for non-finite faces: never near a ray
         return self._cached(("spheres", dtype), build)
 
+    def group_spheres(self, dtype=None):
+        """`packets.group_spheres` of `bounding_spheres(dtype)` (built on first use)."""
+        dtype = dtype or self.dtype
+        return self._cached(("groups", dtype), lambda: packets.group_spheres(
+            *(x.contiguous().numpy() for x in self.bounding_spheres(dtype))))
+
     def intersect(self, rays: Rays, leaving=None, backend=None) -> Hit:
         """The nearest hit of each ray (`Hit`, differentiable), see the class notes.
 
         `leaving` is accepted for the Surface interface and not needed: a ray starting
         on a face is told apart by the kernel's self-hit bound and Embree's retries."""
         return self._intersect(rays, backend)
+
+    def distance(self, rays: Rays, backend=None):
+        """The distance to each ray's nearest hit and the face hit: `(t [m], index [m])`,
+        the `t` and `index` of `intersect` (the same numbers; +inf and -1 for a miss; t
+        differentiable with respect to the rays and the vertices), without the points,
+        normals and sides. For depth maps and visibility: by Embree's packets the pass
+        then writes 13 bytes a ray instead of 38 (float32 rays), 1.04 times faster on the
+        render scene of benchmarks/bench_mitsuba.py. Other searches (the torch BVH,
+        fewer rays than `packets.FROM_RAYS`) compute the whole record and return these."""
+        hit = self._intersect(rays, backend, lean=True)
+        return hit.t, hit.index
 
     def residual(self, points, index=None):
         tri = self.triangles[index.clamp(min=0)]
@@ -242,10 +259,11 @@ class Mesh(Surface):
             return type(self)(source.to(device=device, dtype=dtype), faces, self.backend)
         return self._cached(("to", dtype, device), build)
 
-    def _intersect(self, rays, backend=None, out=None):
+    def _intersect(self, rays, backend=None, out=None, lean=False):
         """`intersect`; where nothing needs gradients, the points and normals are
         written into `out` `[m, 2, 3]` (Odak's layout) when given, and the hit record's
-        `point` and `normal` are views of it."""
+        `point` and `normal` are views of it. `lean`: by Embree's packets, the record's
+        `point` and `normal` are None (`distance`)."""
         if not isinstance(rays, Rays):
             raise TypeError(f"rays: expected core.Rays, got {type(rays).__name__} (use Rays.from_odak for [m, 2, 3])")
         if rays.device != self.device:
@@ -257,7 +275,7 @@ class Mesh(Surface):
         backend = _backend(self.backend if backend is None else backend, self.device)
         origin, direction = rays.origin.detach(), rays.direction.detach()
         if backend == "embree" and self.embree().packets_for(len(rays)) is not None:
-            return self._fused(rays, self.embree(), vertices, out)
+            return self._fused(rays, self.embree(), vertices, out, lean)
         with torch.no_grad():
             if backend == "exhaustive":
                 index = brute_force_search(origin, direction, self.triangles.detach().to(dtype))
@@ -280,40 +298,41 @@ class Mesh(Surface):
         again = second_phase(rays.select(rows), self, vertices, settled)
         for n in ("mask", "front", "index"):  # no gradients: mended in place
             getattr(hit, n).index_put_((rows,), getattr(again, n))
-        values = ("t", "point", "normal")
+        values = ("t", "point", "normal") if hit.point is not None else ("t",)  # (lean: `distance`)
         if any(getattr(h, n).requires_grad for h in (hit, again) for n in values):
-            return Hit(*(getattr(hit, n).index_put((rows,), getattr(again, n)) for n in values),
-                       hit.mask, hit.front, hit.index)
+            mended = {n: getattr(hit, n).index_put((rows,), getattr(again, n)) for n in values}
+            return Hit(mended["t"], mended.get("point"), mended.get("normal"), hit.mask, hit.front, hit.index)
         for n in values:  # nothing to differentiate: mend the few disputed rows in place
             getattr(hit, n).index_put_((rows,), getattr(again, n))
         return hit
 
-    def _fused(self, rays, index, vertices, out):
+    def _fused(self, rays, index, vertices, out, lean=False):
         """`_intersect` by Embree's packets with the second phase and the kernel in the
         same compiled pass (`core.accel.packets`; with gradients through `_FusedHit`); the
         rays whose face the kernel rejects are settled as in `_intersect`."""
         origin, direction = rays.origin, rays.direction
         if torch.is_grad_enabled() and (origin.requires_grad or direction.requires_grad or vertices.requires_grad):
-            *fields, rows, near = _FusedHit.apply(origin, direction, vertices, self, index)
+            *fields, rows, near = _FusedHit.apply(origin, direction, vertices, self, index, lean)
             hit = Hit(*fields)
         else:
-            hit, rows, near = _fused_forward(self, index, origin.detach(), direction.detach(), vertices.detach(), out)
+            hit, rows, near = _fused_forward(self, index, origin.detach(), direction.detach(), vertices.detach(), out,
+                                             lean)
         return self._settle(hit, rays, vertices, rows, near, packed=True) if rows.numel() else hit
 
-    def _settle_side(self, origin, direction, vertices, hit, pn, rows):
-        """`embree.settle` for `rows` of the record `hit` (numpy views; no gradients; its
-        points and normals are the flat numpy array `pn`, 6 numbers a ray) whose ray
-        passes just outside its Embree face, compiled in one call
-        (`_compiled._settle_side`): the ring search, then for the rows it leaves the
-        exact search where `embree._exact_search` makes it by bounding spheres; the
-        records are mended in place. The rows left for the BVH's search come back."""
-        if not rows.size:
-            return rows
+    def _settle_side(self, origin, direction, vertices, record, rows, status):
+        """`embree.settle` for those of the flagged `rows` (ascending) of the fused pass's
+        `record` (numpy: index, t, the points and normals flat, mask, front; no
+        gradients) whose ray passes just outside its Embree face (`status` 2), compiled
+        in one call (`_compiled._settle_side`): the ring search, then for the rows it
+        leaves the exact search where `embree._exact_search` makes it by bounding
+        spheres; the records are mended in place. Returns the rows left for
+        `Mesh._settle` (those near their start, status 1, and those left for the BVH's
+        search) and whether each is near its start."""
         b = self._settle_arrays(vertices.dtype)
         o, d = origin.contiguous().numpy(), direction.contiguous().numpy()
         return packets.compiled()._settle_side(
-            rows, o, d, b.vertices, b.faces, b.ulps, b.welded, b.offsets, b.around, b.centre, b.radius, b.table,
-            hit.index.numpy(), hit.t.numpy(), pn, hit.mask.numpy(), hit.front.numpy(), SPHERE_PAIRS, SPHERE_FACES)
+            rows, status, o, d, b.vertices, b.faces, b.ulps, b.welded, b.offsets, b.around, b.centre, b.radius, b.group,
+            b.table, *record, SPHERE_PAIRS, SPHERE_FACES)
 
     def _settle_arrays(self, dtype):
         """What `_settle_side` reads, as numpy arrays in `dtype` (built on first use): the
@@ -327,40 +346,49 @@ class Mesh(Surface):
             return SimpleNamespace(vertices=v.numpy(), faces=self.faces.contiguous().numpy(), ulps=packets._ulps(v),
                                    welded=self.welded_faces().contiguous().numpy(), offsets=offsets.numpy(),
                                    around=around.numpy(), centre=centre.contiguous().numpy(),
-                                   radius=radius.contiguous().numpy(), table=table.numpy())
+                                   radius=radius.contiguous().numpy(), group=self.group_spheres(dtype),
+                                   table=table.numpy())
         return self._cached(("settle", dtype), build)
 
 
-def _fused_forward(mesh, index, origin, direction, vertices, out=None):
+_NUMPY = {torch.float32: np.float32, torch.float64: np.float64}  # (the dtypes of rays here)
+
+
+def _fused_forward(mesh, index, origin, direction, vertices, out=None, lean=False):
     """The hit record by `EmbreeIndex.intersect` (no gradients), the `rows` (int64) left
     for `Mesh._settle` and, for each, whether its ray passes inside its face too near
     its start (`near`; see `_compiled.for_width`'s `fused`). Points and normals are
-    written into `out [m, 2, 3]` if given."""
+    written into `out [m, 2, 3]` if given; with `lean`, none are computed (the record's
+    `point` and `normal` are None)."""
     m, dtype = origin.shape[0], origin.dtype
     # the points and normals are written in Odak's layout [m, 2, 3], contiguous: into
-    # `out` where it is, else into a buffer copied into `out` at the end
-    work = out if out is not None and out.is_contiguous() else torch.empty(m, 2, 3, dtype=dtype)
-    pn = work.numpy().reshape(m, 6)
-    # mask all True and status all 0 to start with (see `_compiled.for_width`), by numpy
-    # on this thread (a torch fill this long would wake its OpenMP workers)
-    hit = Hit(torch.empty(m, dtype=dtype), work[:, 0], work[:, 1], torch.from_numpy(np.ones(m, np.bool_)),
-              torch.empty(m, dtype=torch.bool), torch.empty(m, dtype=torch.long))
+    # `out` where it is, else into a buffer copied into `out` at the end. All by numpy on
+    # this thread (a torch fill this long would wake its OpenMP workers; and each torch
+    # call costs more than numpy's, the more so with the caches cold after the pass):
+    # mask all True and status all 0 to start with (see `_compiled.for_width`)
+    if lean:
+        work = None
+        pn = np.empty((0, 6), _NUMPY[dtype])
+    else:
+        work = out if out is not None and out.is_contiguous() else torch.from_numpy(np.empty((m, 2, 3), _NUMPY[dtype]))
+        pn = work.numpy().reshape(m, 6)
+    record = [np.empty(m, np.int64), np.empty(m, pn.dtype), pn, np.ones(m, np.bool_), np.empty(m, np.bool_)]
     status = np.zeros(m, np.int8)
-    arrays = [hit.index.numpy(), hit.t.numpy(), pn, hit.mask.numpy(), hit.front.numpy(), status]
     table = mesh._cached(("rows", dtype), lambda: face_rows(*mesh.face_table(dtype)))
-    rows = index.intersect(origin, direction, table, vertices, mesh.faces, CHECK_MARGIN, arrays)
-    near = status[rows] == 1
-    if rows.size > near.sum():
+    rows = index.intersect(origin, direction, table, vertices, mesh.faces, CHECK_MARGIN, record + [status])
+    if rows.size:
         # the rays just outside their face, settled here (compiled; their records mended
         # in place, so that `_FusedHit` saves the final faces and distances); the rays that
         # this leaves, and those near their start, are left for `Mesh._settle`
-        left = mesh._settle_side(origin, direction, vertices, hit, pn.reshape(-1), rows[~near])
-        keep = near.copy()
-        keep[np.searchsorted(rows, left)] = True
-        rows, near = rows[keep], near[keep]
-    if work is not out and out is not None:
+        record[2] = pn.reshape(-1)
+        rows, near = mesh._settle_side(origin, direction, vertices, record, rows, status)
+    else:
+        near = np.zeros(0, np.bool_)
+    if work is not None and work is not out and out is not None:
         out.copy_(work)
-        hit.point, hit.normal = out[:, 0], out[:, 1]
+        work = out
+    hit = Hit(torch.from_numpy(record[1]), None if lean else work[:, 0], None if lean else work[:, 1],
+              torch.from_numpy(record[3]), torch.from_numpy(record[4]), torch.from_numpy(record[0]))
     return hit, torch.from_numpy(rows), torch.from_numpy(near)
 
 
@@ -371,8 +399,8 @@ class _FusedHit(torch.autograd.Function):
     closed form, added up per vertex in one compiled loop)."""
 
     @staticmethod
-    def forward(ctx, origin, direction, vertices, mesh, index):
-        hit, rows, near = _fused_forward(mesh, index, origin.detach(), direction.detach(), vertices.detach())
+    def forward(ctx, origin, direction, vertices, mesh, index, lean=False):
+        hit, rows, near = _fused_forward(mesh, index, origin.detach(), direction.detach(), vertices.detach(), lean=lean)
         ctx.mark_non_differentiable(hit.mask, hit.front, hit.index, rows, near)
         ctx.save_for_backward(origin.detach(), direction.detach(), vertices.detach(), hit.t)
         # (the caller mends `index` in place on the rows it settles anew, whose values it
@@ -394,7 +422,7 @@ class _FusedHit(torch.autograd.Function):
         ctx.embree.backward(origin.contiguous().numpy(), direction.contiguous().numpy(), vertices.contiguous().numpy(),
                             ctx.faces.numpy(), ctx.index.numpy(), t.numpy(), gt.numpy(), gp.numpy(), gn.numpy(),
                             go.numpy(), gd.numpy(), gv.numpy())
-        return (go if need_o else None), (gd if need_d else None), (gv if need_v else None), None, None
+        return (go if need_o else None), (gd if need_d else None), (gv if need_v else None), None, None, None
 
 
 class Triangles(Mesh):
