@@ -570,3 +570,28 @@ def test_distance_gradients_are_intersect_s():
     for a, b in zip(grads(True), grads(False)):
         assert float(a.abs().max()) > 0
         assert torch.allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_group_spheres_enclose_their_faces_spheres():
+    """`packets.group_spheres`: every face is in one group, every finite face's sphere
+    lies inside its group's (checked in float64 against the distances computed here),
+    a face that is not finite is left out, and a group of such faces only is NaN."""
+    g = torch.Generator().manual_seed(23)
+    centre = torch.randn(1000, 3, generator=g, dtype=torch.float64) * torch.tensor([1.0, 100.0, 1e-3],
+                                                                                   dtype=torch.float64)
+    radius = torch.rand(1000, generator=g, dtype=torch.float64) * 0.1
+    centre[[3, 500]] = float("nan")  # two faces never hit (among finite ones)
+    radius[[3, 500]] = float("nan")
+    centre, radius = centre.numpy(), radius.numpy()
+    nan_group = np.full((packets.GROUP, 3), np.nan)
+    group = packets.group_spheres(np.concatenate((centre, nan_group)), np.concatenate((radius, nan_group[:, 0])))
+    members = group.members
+    assert sorted(members.tolist()) == list(range(1000 + packets.GROUP))
+    finite = np.isfinite(radius)
+    for k in range(len(group.radius) - 1):
+        faces = members[k * group.size:(k + 1) * group.size]
+        faces = faces[(faces < 1000)]
+        faces = faces[finite[faces]]
+        reach = np.linalg.norm(centre[faces] - group.centre[k], axis=1) + radius[faces]
+        assert (reach <= group.radius[k]).all() and np.isfinite(group.radius[k])
+    assert np.isnan(group.radius[-1]) and np.isnan(group.centre[-1]).all()  # the faces that are not finite

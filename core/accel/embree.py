@@ -212,9 +212,10 @@ class EmbreeIndex:
     def intersect(self, origin, direction, faces, vertices, corners, margin, out):
         """Embree's face per ray, the second phase and the kernel where it is needed, in
         one pass (`_compiled.for_width`'s `fused`): fills `out` = (index, t, points and
-        normals `[m, 6]`, mask, front, status), numpy arrays; `faces` is `packets.face_rows` of the
-        mesh in the rays' dtype, `vertices` its vertices in that dtype and `corners` its
-        faces (tensors). Returns the rows whose status is not 0 (int64, ascending)."""
+        normals `[m, 6]` or empty, mask, front, status), numpy arrays; `faces` is
+        `packets.face_rows` of the mesh in the rays' dtype, `vertices` its vertices in
+        that dtype and `corners` its faces (tensors). Returns the rows whose status is not
+        0 (int64, ascending)."""
         o, d, rows = origin.contiguous().numpy(), direction.contiguous().numpy(), faces.numpy()
         v, c = vertices.contiguous().numpy(), corners.contiguous().numpy()
         ulps = packets._ulps(vertices)

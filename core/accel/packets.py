@@ -42,7 +42,7 @@ COHERENT_SPREAD = 0.1
 COHERENT_WIDTH = 0.02
 # None: each query decides as above, from a sample of PLAN_SAMPLES packets spread over
 # its rays (read from memory that the query has not touched yet: 256 of them took 0.1
-# to 0.15 ms on the render scene of benchmarks/bench_mitsuba.py, a 1.2 % of its time);
+# to 0.15 ms on the render scene of benchmarks/bench_mitsuba.py, 1.2 % of its time);
 # True or False: every packet together, or none.
 TOGETHER = None
 PLAN_SAMPLES = 64
