@@ -438,9 +438,9 @@ def _nearest_all(origin, direction, rows, vertices, corners, ulps, centre, radiu
     ray's line meets in front of its start or around it. The faces come in groups of
     `group.size` faces near each other (runs of `group.members`), each with a sphere
     enclosing theirs (`group`, see `packets.group_spheres`, float64, tested in
-    float64): a face's sphere is tested
-    only where its group's is met. The groups' spheres are tested first for all
-    groups, in a loop with no branch (vectorized). On the render scene of
+    float64): a face's sphere is tested only where its group's is met. The groups'
+    spheres are tested first for all groups, in a loop with no branch (vectorized).
+    On the render scene of
     benchmarks/bench_mitsuba.py (3,201 faces), the 45 rays that pass just outside
     their Embree face take 0.05 ms, against 0.16 ms testing every face's sphere."""
     best = np.full(rows.shape[0], -1, np.int64)

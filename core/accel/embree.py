@@ -225,12 +225,13 @@ class EmbreeIndex:
             into = np.empty(oo.shape[0] if sl.start is not None else order.shape[0], np.int64)  # (not touched)
             count = self.packets.intersect(oo, dd, order, limits, rows, v, c, ulps, margin, self.scale, JITTER,
                                            [x[sl] for x in out] + [into])
-            # (a share as the rays come gives its rows ascending; a share of sorted rays not)
-            flagged.append((sl.start or 0, into[:count] + sl.start if sl.start else into[:count], sl.start is None))
+            flagged.append((sl.start, into[:count] + sl.start if sl.start else into[:count]))
         self._split(o, d, None, work)
-        flagged.sort(key=lambda part: part[0])
+        # shares of the rays as they come (a slice each) give their rows ascending, in the
+        # order of their slices; shares of sorted rays (start None) do not
+        flagged.sort(key=lambda part: part[0] or 0)
         found = flagged[0][1] if len(flagged) == 1 else np.concatenate([part[1] for part in flagged])
-        return np.sort(found) if flagged[0][2] else found
+        return found if flagged[0][0] is not None else np.sort(found)
 
     def backward(self, origin, direction, vertices, faces, index, t, gt, gp, gn, go, gd, gv):
         """`packets.backward` (the gradients of `intersect`'s record, numpy arrays) with the

@@ -209,6 +209,12 @@ class Mesh(Surface):
             return centre, radius  # NaN for non-finite faces: never near a ray
         return self._cached(("spheres", dtype), build)
 
+    def face_rows(self, dtype=None):
+        """`packets.face_rows` of `face_table(dtype)`: one row of 16 numbers per face, the
+        fused pass's table (built on first use)."""
+        dtype = dtype or self.dtype
+        return self._cached(("rows", dtype), lambda: face_rows(*self.face_table(dtype)))
+
     def group_spheres(self, dtype=None):
         """`packets.group_spheres` of `bounding_spheres(dtype)` (built on first use)."""
         dtype = dtype or self.dtype
@@ -342,7 +348,7 @@ class Mesh(Surface):
             offsets, around = self.rings()
             centre, radius = self.bounding_spheres(dtype)
             v = self.vertices.detach().to(dtype).contiguous()
-            table = self._cached(("rows", dtype), lambda: face_rows(*self.face_table(dtype)))
+            table = self.face_rows(dtype)
             return SimpleNamespace(vertices=v.numpy(), faces=self.faces.contiguous().numpy(), ulps=packets._ulps(v),
                                    welded=self.welded_faces().contiguous().numpy(), offsets=offsets.numpy(),
                                    around=around.numpy(), centre=centre.contiguous().numpy(),
@@ -374,7 +380,7 @@ def _fused_forward(mesh, index, origin, direction, vertices, out=None, lean=Fals
         pn = work.numpy().reshape(m, 6)
     record = [np.empty(m, np.int64), np.empty(m, pn.dtype), pn, np.ones(m, np.bool_), np.empty(m, np.bool_)]
     status = np.zeros(m, np.int8)
-    table = mesh._cached(("rows", dtype), lambda: face_rows(*mesh.face_table(dtype)))
+    table = mesh.face_rows(dtype)
     rows = index.intersect(origin, direction, table, vertices, mesh.faces, CHECK_MARGIN, record + [status])
     if rows.size:
         # the rays just outside their face, settled here (compiled; their records mended
